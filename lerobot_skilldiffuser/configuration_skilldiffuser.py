@@ -1,0 +1,245 @@
+"""Configuration of the SkillDiffuser policy (Liang et al., CVPR 2024).
+
+Defaults are the paper's LOReL setup (supplementary Table 10 and the architecture facts in
+the project's reference notes); `configs/` holds the full training setups.
+"""
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamConfig, DiffuserSchedulerConfig
+
+NOISE_SCHEDULERS = ("DDPM", "DDIM")
+LOREL_CONV_BACKBONE = "lorel_conv"
+
+
+@PreTrainedConfig.register_subclass("skilldiffuser")
+@dataclass
+class SkillDiffuserConfig(PreTrainedConfig):
+    """Configuration class for SkillDiffuserPolicy.
+
+    The policy works in chunks of `horizon` steps. For each chunk a skill predictor reads the
+    language instruction and the last `n_obs_steps` observations, its output is snapped to one
+    of `num_skills` codebook entries, and a diffusion planner conditioned on that skill samples
+    `horizon` latent states, the first one fixed to the current latent. An inverse-dynamics MLP
+    turns each pair of consecutive planned latents into an action, so one plan yields
+    `horizon - 1` actions; the policy replans every `replan_every` steps.
+
+    Args:
+        n_obs_steps: Observations (current and previous) the skill predictor sees.
+        horizon: Latent states per plan, the current one included (H in the paper).
+        replan_every: Actions executed from each plan before replanning; at most
+            `horizon - 1` (the authors used `horizon - 1`).
+        normalization_mapping: Normalization mode per feature type. Images stay in [0, 1] as
+            in the paper; actions are min-max scaled to [-1, 1] and planned actions clamped there.
+        text_encoder_name: Hugging Face hub id or local directory of the frozen text encoder.
+        tokenizer_max_length: Instructions are truncated to this many tokens.
+        vision_backbone: "lorel_conv" (the paper's conv net, trained from scratch) or the name
+            of a torchvision ResNet ("resnet18", ...).
+        pretrained_backbone_weights: torchvision weights name for a ResNet backbone (for
+            example "ResNet18_Weights.IMAGENET1K_V1"); None trains it from scratch.
+        image_size: Every camera frame is resized to image_size x image_size before encoding.
+        image_encoder_channels: Output channels of the conv layers of "lorel_conv".
+        image_encoder_kernel_size: Kernel size of those conv layers (strides alternate 2, 1).
+        image_encoder_mlp_dims: Hidden widths of the fully connected layers after the convs;
+            the last layer maps to `hidden_dim`.
+        use_state: Add a linear embedding of `observation.state` to the image embedding. The
+            paper plans from images only.
+        hidden_dim: Width of the skill predictor and of the latent states.
+        skill_predictor_layers / skill_predictor_heads / skill_predictor_mlp_dim /
+        skill_predictor_dropout: The skill predictor transformer.
+        num_skills: Codebook size K.
+        skill_code_dim: Codebook vectors live in this dim (the skill is projected in and out).
+        codebook_decay: EMA decay of the codebook updates.
+        codebook_kmeans_init: Initialise the codebook by k-means on the first training batch
+            (otherwise from random data points).
+        codebook_kmeans_iters: k-means iterations of that initialisation.
+        commitment_weight: Weight of the commitment loss MSE(sg[code], skill).
+        unet_dim / unet_dim_mults / unet_kernel_size / unet_n_groups: The temporal U-Net.
+        condition_mlp_dim: Hidden width of the skill-condition MLP.
+        condition_dropout: Probability of dropping the skill condition in training
+            (classifier-free guidance).
+        guidance_weight: w in eps = eps_uncond + w * (eps_cond - eps_uncond).
+        noise_scheduler_type: "DDPM" or "DDIM" (diffusers schedulers).
+        num_train_timesteps: Diffusion steps of the forward process.
+        beta_schedule: diffusers beta schedule ("squaredcos_cap_v2" is the cosine schedule).
+        clip_sample / clip_sample_range: Clip the predicted clean latents at each denoising
+            step. Latent states are squashed into (-1, 1) (tanh of a LayerNorm), so the paper's
+            clip at 1 keeps them in range.
+        num_inference_steps: Denoising steps at sampling time; None means num_train_timesteps.
+        planner_ema_decay / planner_ema_update_every / planner_ema_start_step: The EMA copy of
+            the planner used for sampling. Before the start step it is a plain copy.
+        inverse_dynamics_hidden_dims: Hidden widths of the inverse-dynamics MLP.
+        diffusion_loss_weight: lambda in commitment + lambda * diffusion + inverse dynamics.
+        skill_predictor_lr / planner_lr / inverse_dynamics_lr: Learning rates of the three
+            parameter groups (Adam).
+    """
+
+    # Inputs / output structure.
+    n_obs_steps: int = 1
+    horizon: int = 8
+    replan_every: int = 7
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # Language encoder (frozen).
+    text_encoder_name: str = "distilbert-base-uncased"
+    tokenizer_max_length: int = 32
+
+    # Image encoder.
+    vision_backbone: str = LOREL_CONV_BACKBONE
+    pretrained_backbone_weights: str | None = None
+    image_size: int = 64
+    image_encoder_channels: tuple[int, ...] = (32, 32, 64, 64, 128, 128, 256, 256)
+    image_encoder_kernel_size: int = 4
+    image_encoder_mlp_dims: tuple[int, ...] = (512, 512, 512, 512)
+    use_state: bool = False
+
+    # Skill predictor.
+    hidden_dim: int = 128
+    skill_predictor_layers: int = 1
+    skill_predictor_heads: int = 4
+    skill_predictor_mlp_dim: int = 512
+    skill_predictor_dropout: float = 0.1
+
+    # Skill codebook.
+    num_skills: int = 20
+    skill_code_dim: int = 16
+    codebook_decay: float = 0.99
+    codebook_kmeans_init: bool = True
+    codebook_kmeans_iters: int = 10
+    commitment_weight: float = 0.25
+
+    # Diffusion planner.
+    unet_dim: int = 128
+    unet_dim_mults: tuple[int, ...] = (1, 4, 8)
+    unet_kernel_size: int = 5
+    unet_n_groups: int = 8
+    condition_mlp_dim: int = 512
+    condition_dropout: float = 0.25
+    guidance_weight: float = 1.2
+
+    # Noise scheduler.
+    noise_scheduler_type: str = "DDPM"
+    num_train_timesteps: int = 200
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    num_inference_steps: int | None = None
+
+    # EMA copy of the planner.
+    planner_ema_decay: float = 0.995
+    planner_ema_update_every: int = 10
+    planner_ema_start_step: int = 2000
+
+    # Inverse dynamics.
+    inverse_dynamics_hidden_dims: tuple[int, ...] = (256, 256)
+
+    # Loss.
+    diffusion_loss_weight: float = 0.005
+
+    # Training presets.
+    skill_predictor_lr: float = 1e-6
+    planner_lr: float = 1e-3
+    inverse_dynamics_lr: float = 1e-3
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 0.0
+    optimizer_grad_clip_norm: float = 0.25
+    scheduler_name: str = "constant_with_warmup"
+    scheduler_warmup_steps: int = 5000
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.n_obs_steps < 1:
+            raise ValueError(f"`n_obs_steps` must be at least 1. Got {self.n_obs_steps=}")
+        if self.horizon < 2:
+            raise ValueError(f"`horizon` must be at least 2 (a plan needs a next state). Got {self.horizon=}")
+        if not 1 <= self.replan_every <= self.horizon - 1:
+            raise ValueError(
+                "A plan of `horizon` latent states yields `horizon - 1` actions, so `replan_every` must be "
+                f"in [1, horizon - 1]. Got {self.replan_every=} and {self.horizon=}"
+            )
+        downsampling_factor = 2 ** (len(self.unet_dim_mults) - 1)
+        if self.horizon % downsampling_factor != 0:
+            raise ValueError(
+                "The U-Net halves the horizon at each level but the last, so `horizon` must be a multiple "
+                f"of 2 ** (len(unet_dim_mults) - 1). Got {self.horizon=} and {self.unet_dim_mults=}"
+            )
+        if self.noise_scheduler_type not in NOISE_SCHEDULERS:
+            raise ValueError(
+                f"`noise_scheduler_type` must be one of {NOISE_SCHEDULERS}. Got {self.noise_scheduler_type=}"
+            )
+        if self.vision_backbone != LOREL_CONV_BACKBONE and not self.vision_backbone.startswith("resnet"):
+            raise ValueError(
+                f"`vision_backbone` must be '{LOREL_CONV_BACKBONE}' or a torchvision ResNet. "
+                f"Got {self.vision_backbone=}"
+            )
+        if self.pretrained_backbone_weights is not None and self.vision_backbone == LOREL_CONV_BACKBONE:
+            raise ValueError(
+                f"`pretrained_backbone_weights` needs a torchvision backbone, not '{LOREL_CONV_BACKBONE}'."
+            )
+        if not 0.0 <= self.condition_dropout < 1.0:
+            raise ValueError(f"`condition_dropout` must be in [0, 1). Got {self.condition_dropout=}")
+        if self.num_skills < 2:
+            raise ValueError(f"`num_skills` must be at least 2. Got {self.num_skills=}")
+        if self.hidden_dim % self.skill_predictor_heads != 0:
+            raise ValueError(
+                f"`hidden_dim` must be divisible by `skill_predictor_heads`. "
+                f"Got {self.hidden_dim=} and {self.skill_predictor_heads=}"
+            )
+        if self.num_inference_steps is not None and not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+            raise ValueError(
+                f"`num_inference_steps` must be in [1, num_train_timesteps]. Got {self.num_inference_steps=}"
+            )
+
+    @property
+    def drop_n_last_frames(self) -> int:
+        # A training sample needs `horizon` frames from its first one on.
+        return self.horizon - 1
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        # `n_obs_steps` frames of history ending at the current one, then the rest of the plan.
+        return list(range(1 - self.n_obs_steps, self.horizon))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        # One action per pair of consecutive planned states.
+        return list(range(self.horizon - 1))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        # `get_optim_params` gives each parameter group its own learning rate; this one is the default.
+        return AdamConfig(
+            lr=self.planner_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
+        return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
+
+    def validate_features(self) -> None:
+        if not self.image_features:
+            raise ValueError(
+                "SkillDiffuser plans from camera images but the inputs have no `observation.image*` feature. "
+                f"Input features: {sorted(self.input_features)}"
+            )
+        if self.action_feature is None:
+            raise ValueError(f"SkillDiffuser needs an `action` output feature. Got {sorted(self.output_features)}")
+        if self.use_state and self.robot_state_feature is None:
+            raise ValueError("`use_state=true` needs an `observation.state` input feature, and there is none.")
+        for key, feature in self.image_features.items():
+            if len(feature.shape) != 3:
+                raise ValueError(f"`{key}` must be a (channels, height, width) image. Got shape {feature.shape}")

@@ -1,0 +1,107 @@
+"""Observation encoders: camera frames (and optionally the robot state) to state embeddings."""
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+import torchvision
+from einops import rearrange
+from torch import Tensor, nn
+
+from lerobot.utils.constants import OBS_STATE
+
+from .configuration_skilldiffuser import LOREL_CONV_BACKBONE, SkillDiffuserConfig
+from .nn_utils import make_mlp
+
+
+class LorelConvEncoder(nn.Module):
+    """The paper's LOReL image encoder: strided 4x4 convs, then a ReLU MLP, trained from scratch."""
+
+    def __init__(self, config: SkillDiffuserConfig, in_channels: int):
+        super().__init__()
+        kernel = config.image_encoder_kernel_size
+        layers: list[nn.Module] = []
+        for i, out_channels in enumerate(config.image_encoder_channels):
+            # Strides alternate 2, 1; padding (k - 1) // 2 gives the paper's 1024 features at 64x64.
+            stride = 2 if i % 2 == 0 else 1
+            layers += [nn.Conv2d(in_channels, out_channels, kernel, stride, padding=(kernel - 1) // 2), nn.ReLU()]
+            in_channels = out_channels
+        self.convs = nn.Sequential(*layers)
+        with torch.no_grad():
+            probe = torch.zeros(1, layers[0].in_channels, config.image_size, config.image_size)
+            flat_dim = self.convs(probe).numel()
+        self.mlp = make_mlp([flat_dim, *config.image_encoder_mlp_dims, config.hidden_dim])
+
+    def forward(self, images: Tensor) -> Tensor:
+        """(N, C, S, S) in [0, 1] -> (N, hidden_dim)."""
+        return self.mlp(self.convs(images).flatten(1))
+
+
+class ResNetEncoder(nn.Module):
+    """A torchvision ResNet trunk with a linear read-out; ImageNet-normalised when pretrained."""
+
+    def __init__(self, config: SkillDiffuserConfig, in_channels: int):
+        super().__init__()
+        weights = (
+            torchvision.models.get_weight(config.pretrained_backbone_weights)
+            if config.pretrained_backbone_weights
+            else None
+        )
+        backbone = getattr(torchvision.models, config.vision_backbone)(weights=weights)
+        if in_channels != backbone.conv1.in_channels:
+            raise ValueError(f"`{config.vision_backbone}` takes RGB images, got {in_channels} channels.")
+        feature_dim = backbone.fc.in_features
+        backbone.fc = nn.Identity()
+        self.backbone = backbone
+        self.readout = nn.Linear(feature_dim, config.hidden_dim)
+        preset = weights.transforms() if weights is not None else None
+        mean = torch.tensor(preset.mean if preset else [0.0] * in_channels).view(1, -1, 1, 1)
+        std = torch.tensor(preset.std if preset else [1.0] * in_channels).view(1, -1, 1, 1)
+        self.register_buffer("mean", mean, persistent=False)
+        self.register_buffer("std", std, persistent=False)
+
+    def forward(self, images: Tensor) -> Tensor:
+        """(N, C, S, S) in [0, 1] -> (N, hidden_dim)."""
+        return self.readout(self.backbone((images - self.mean) / self.std))
+
+
+class ObservationEncoder(nn.Module):
+    """Sum of one image encoder per camera (and a linear state embedding when `use_state`).
+
+    Frames of any size are resized to `image_size` first, so the 480x480 frames of lerobot's
+    Meta-World env and the 64x64 LOReL frames go through the same network.
+    """
+
+    def __init__(self, config: SkillDiffuserConfig):
+        super().__init__()
+        self.config = config
+        encoder_cls = LorelConvEncoder if config.vision_backbone == LOREL_CONV_BACKBONE else ResNetEncoder
+        self.image_keys = list(config.image_features)
+        # ModuleDict keys cannot contain dots.
+        self.image_encoders = nn.ModuleDict(
+            {
+                _module_key(key): encoder_cls(config, in_channels=feature.shape[0])
+                for key, feature in config.image_features.items()
+            }
+        )
+        self.state_embedding = (
+            nn.Linear(config.robot_state_feature.shape[0], config.hidden_dim) if config.use_state else None
+        )
+
+    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+        """Frames (B, T, C, H, W) per camera (and state (B, T, D)) -> embeddings (B, T, hidden_dim)."""
+        size = self.config.image_size
+        embedding = None
+        for key in self.image_keys:
+            batch_size = batch[key].shape[0]
+            images = rearrange(batch[key], "b t c h w -> (b t) c h w")
+            if images.shape[-2:] != (size, size):
+                images = F.interpolate(images, size=(size, size), mode="bilinear", antialias=True)
+            features = self.image_encoders[_module_key(key)](images)  # (B*T, hidden)
+            features = rearrange(features, "(b t) d -> b t d", b=batch_size)
+            embedding = features if embedding is None else embedding + features
+        if self.state_embedding is not None:
+            embedding = embedding + self.state_embedding(batch[OBS_STATE])
+        return embedding
+
+
+def _module_key(feature_key: str) -> str:
+    return feature_key.replace(".", "_")

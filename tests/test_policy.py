@@ -1,0 +1,348 @@
+"""Unit tests of the SkillDiffuser policy on tiny configs (CPU)."""
+
+import copy
+
+import pytest
+import torch
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
+from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
+from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
+from tiny_setup import ACTION_DIM, IMAGE_KEY, IMAGE_SHAPE, STATE_DIM, TASKS, make_tiny_text_encoder, tiny_config
+
+BATCH = 4
+
+
+@pytest.fixture(scope="session")
+def text_encoder(tmp_path_factory):
+    return make_tiny_text_encoder(tmp_path_factory.mktemp("text_encoder"))
+
+
+@pytest.fixture
+def policy(text_encoder):
+    torch.manual_seed(0)
+    return SkillDiffuserPolicy(tiny_config(text_encoder))
+
+
+def training_batch(config: SkillDiffuserConfig, batch_size: int = BATCH) -> dict:
+    frames = config.n_obs_steps + config.horizon - 1
+    return {
+        IMAGE_KEY: torch.rand(batch_size, frames, *IMAGE_SHAPE),
+        "observation.state": torch.randn(batch_size, frames, STATE_DIM),
+        "action": torch.rand(batch_size, config.horizon - 1, ACTION_DIM) * 2 - 1,
+        "action_is_pad": torch.zeros(batch_size, config.horizon - 1, dtype=torch.bool),
+        "task": [TASKS[i % len(TASKS)] for i in range(batch_size)],
+    }
+
+
+def rollout_batch(batch_size: int = BATCH, height: int = 40) -> dict:
+    return {
+        IMAGE_KEY: torch.rand(batch_size, IMAGE_SHAPE[0], height, height),
+        "observation.state": torch.randn(batch_size, STATE_DIM),
+        "task": [TASKS[i % len(TASKS)] for i in range(batch_size)],
+    }
+
+
+def test_forward_loss_is_finite_and_reports_terms(policy):
+    policy.train()
+    loss, info = policy.forward(training_batch(policy.config))
+    assert torch.isfinite(loss)
+    assert set(info) == {
+        "commitment_loss",
+        "diffusion_loss",
+        "inverse_dynamics_loss",
+        "codebook_perplexity",
+        "codebook_codes_used",
+    }
+    assert all(isinstance(v, float | int) for v in info.values())
+    assert 1.0 <= info["codebook_perplexity"] <= policy.config.num_skills
+    assert 1 <= info["codebook_codes_used"] <= min(BATCH, policy.config.num_skills)
+
+
+def test_backward_reaches_every_learned_parameter(text_encoder):
+    torch.manual_seed(0)
+    # No condition dropout, so that the skill condition is used by every sample.
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, condition_dropout=0.0))
+    policy.train()
+    policy.forward(training_batch(policy.config))  # initialises the codebook by k-means
+    loss, _ = policy.forward(training_batch(policy.config))
+    loss.backward()
+    for group in policy.get_optim_params():
+        for param in group["params"]:
+            assert param.grad is not None
+        assert sum(param.grad.abs().sum() for param in group["params"]) > 0
+    for name, param in policy.model.ema_planner.named_parameters():
+        assert param.grad is None, name
+
+
+def test_frozen_text_encoder_gets_no_gradient_and_is_not_a_parameter(policy):
+    encoder = policy.model.text_encoder.model
+    policy.train()
+    loss, _ = policy.forward(training_batch(policy.config))
+    loss.backward()
+    assert all(not p.requires_grad and p.grad is None for p in encoder.parameters())
+    policy_params = {id(p) for p in policy.parameters()}
+    assert not any(id(p) in policy_params for p in encoder.parameters())
+    assert not any(key.startswith("model.text_encoder") for key in policy.state_dict())
+
+
+def test_forward_does_not_mutate_the_batch(policy):
+    batch = training_batch(policy.config)
+    before = copy.deepcopy(batch)
+    policy.train()
+    policy.forward(batch)
+    assert batch.keys() == before.keys()
+    for key, value in before.items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(batch[key], value), key
+        else:
+            assert batch[key] == value, key
+
+
+def test_text_encoder_runs_once_per_distinct_instruction(policy):
+    encoded = []
+    hook = policy.model.text_encoder.model.register_forward_hook(
+        lambda module, args, kwargs, output: encoded.append(kwargs["input_ids"].shape[0]), with_kwargs=True
+    )
+    policy.train()
+    for _ in range(3):
+        policy.forward(training_batch(policy.config))
+    policy.eval()
+    policy.select_action(rollout_batch())
+    hook.remove()
+    assert sum(encoded) == len(TASKS)
+
+
+def test_text_features_do_not_depend_on_batch_padding(policy):
+    features_alone, mask_alone = policy.model.text_encoder(["open drawer"], torch.device("cpu"))
+    features, mask = policy.model.text_encoder(
+        ["open drawer", "slide the drawer closed and then shift white mug down"], torch.device("cpu")
+    )
+    length = int((~mask_alone[0]).sum())
+    assert mask[0].sum() > 0  # the short instruction is padded in the mixed batch
+    torch.testing.assert_close(features[0, :length], features_alone[0, :length])
+    assert not mask[0, :length].any() and mask[0, length:].all()
+
+
+def test_select_action_returns_dataset_action_shape_and_replans_on_schedule(policy):
+    policy.eval()
+    plans = []
+    original_plan = policy.model.plan
+    policy.model.plan = lambda *args, **kwargs: plans.append(1) or original_plan(*args, **kwargs)
+    steps = 2 * policy.config.replan_every + 1
+    for _ in range(steps):
+        action = policy.select_action(rollout_batch())
+        assert action.shape == (BATCH, ACTION_DIM)
+        assert action.abs().max() <= 1.0
+    assert len(plans) == 3  # at steps 0, replan_every and 2 * replan_every
+    assert policy.current_skill.shape == (BATCH,)
+    assert policy.current_skill.max() < policy.config.num_skills
+    policy.reset()
+    assert len(policy._queues["action"]) == 0 and policy.current_skill is None
+
+
+def test_predict_action_chunk_returns_whole_plan(policy):
+    policy.eval()
+    chunk = policy.predict_action_chunk(rollout_batch())
+    assert chunk.shape == (BATCH, policy.config.horizon - 1, ACTION_DIM)
+
+
+def test_forced_skill_changes_the_plan(policy):
+    policy.train()
+    policy.forward(training_batch(policy.config))  # k-means initialisation: distinct codes
+    policy.eval()
+    batch = rollout_batch()
+    noise = torch.randn(BATCH, policy.config.horizon, policy.config.hidden_dim)
+    chosen = policy.predict_skill({**batch, IMAGE_KEY: batch[IMAGE_KEY][:, None]})
+    torch.manual_seed(1)
+    free = policy.predict_action_chunk(batch, noise=noise)
+    assert torch.equal(policy.current_skill, chosen)
+    other = (chosen + 1) % policy.config.num_skills
+    torch.manual_seed(1)
+    forced = policy.predict_action_chunk(batch, noise=noise, skill_index=other)
+    assert torch.equal(policy.current_skill, other)
+    assert not torch.allclose(free, forced)
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_codebook_indices_map_back_to_quantized_skills(policy, training):
+    codebook = policy.model.codebook
+    codebook.train()
+    codebook(torch.randn(16, policy.config.hidden_dim))  # k-means initialisation
+    codebook.train(training)
+    before_update = copy.deepcopy(codebook)  # training mode moves the codes after quantizing
+    quantized, indices, _ = codebook(torch.randn(8, policy.config.hidden_dim))
+    torch.testing.assert_close(before_update.embed(indices), quantized)
+    assert indices.shape == (8,) and indices.max() < policy.config.num_skills
+
+
+def test_codebook_changes_only_in_training_mode(policy):
+    codebook = policy.model.codebook
+    initial = codebook.codes.clone()
+    codebook.eval()
+    codebook(torch.randn(16, policy.config.hidden_dim))  # no k-means initialisation in eval mode
+    assert torch.equal(codebook.codes, initial)
+    codebook.train()
+    codebook(torch.randn(16, policy.config.hidden_dim))  # k-means initialisation
+    initialised = codebook.codes.clone()
+    assert not torch.allclose(initialised, initial)
+    codebook.eval()
+    codebook(torch.randn(16, policy.config.hidden_dim) + 3.0)
+    assert torch.equal(codebook.codes, initialised)
+    codebook.train()
+    codebook(torch.randn(16, policy.config.hidden_dim) + 3.0)  # EMA update
+    assert not torch.allclose(codebook.codes, initialised)
+
+
+def test_guidance_weight_one_equals_conditional_prediction(text_encoder):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, guidance_weight=1.0))
+    model = policy.model
+    plan = torch.randn(BATCH, policy.config.horizon, policy.config.hidden_dim)
+    timestep = torch.full((BATCH,), 3)
+    skill = torch.randn(BATCH, policy.config.hidden_dim)
+    conditional = model.ema_planner(plan, timestep, skill, torch.ones(BATCH))
+    unconditional = model.ema_planner(plan, timestep, skill, torch.zeros(BATCH))
+    torch.testing.assert_close(model.guided_noise(plan, timestep, skill), conditional)
+    assert not torch.allclose(conditional, unconditional)
+    model.config.guidance_weight = 2.0
+    torch.testing.assert_close(model.guided_noise(plan, timestep, skill), 2 * conditional - unconditional)
+
+
+@pytest.mark.parametrize("scheduler", ["DDPM", "DDIM"])
+def test_sampling_is_deterministic_under_a_seed(text_encoder, scheduler):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, noise_scheduler_type=scheduler, num_inference_steps=5))
+    policy.eval()
+    batch = rollout_batch()
+
+    def chunk(seed: int) -> torch.Tensor:
+        policy.reset()
+        torch.manual_seed(seed)
+        return policy.predict_action_chunk(batch)
+
+    first = chunk(0)
+    assert torch.equal(first, chunk(0))
+    assert not torch.equal(first, chunk(1))
+
+
+def test_planner_ema_copies_then_averages(policy):
+    model = policy.model
+    start = policy.config.planner_ema_start_step
+    source = next(model.planner.parameters())
+    ema = next(model.ema_planner.parameters())
+    with torch.no_grad():
+        source.add_(1.0)
+    for _ in range(start - 1):
+        policy.update()
+    torch.testing.assert_close(ema, source)  # before the start step: a plain copy
+    with torch.no_grad():
+        source.add_(1.0)
+    previous = ema.clone()
+    policy.update()
+    decay = policy.config.planner_ema_decay
+    torch.testing.assert_close(ema, decay * previous + (1 - decay) * source)
+    assert int(model.planner_ema_step) == start
+
+
+def test_optim_groups_use_the_paper_learning_rates_and_cover_each_parameter_once(policy):
+    groups = policy.get_optim_params()
+    config = policy.config
+    assert [g["lr"] for g in groups] == [config.skill_predictor_lr, config.planner_lr, config.inverse_dynamics_lr]
+    grouped = [id(p) for g in groups for p in g["params"]]
+    trainable = [id(p) for p in policy.parameters() if p.requires_grad]
+    assert len(grouped) == len(set(grouped)) and set(grouped) == set(trainable)
+
+
+def test_save_load_round_trip_is_exact(policy, tmp_path):
+    policy.train()
+    policy.forward(training_batch(policy.config))  # initialises the codebook
+    policy.update()
+    policy.save_pretrained(tmp_path)
+    loaded = SkillDiffuserPolicy.from_pretrained(tmp_path)
+    for key, value in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    policy.eval()
+    outputs = []
+    for model in (policy, loaded):
+        model.reset()
+        torch.manual_seed(0)
+        outputs.append(model.select_action(rollout_batch()))
+    assert torch.equal(outputs[0], outputs[1])
+
+
+def test_accepts_frames_of_any_size(policy):
+    policy.eval()
+    for height in (16, 40, 97):
+        policy.reset()
+        assert policy.select_action(rollout_batch(height=height)).shape == (BATCH, ACTION_DIM)
+
+
+def test_state_is_used_only_when_asked(text_encoder):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, use_state=True))
+    policy.eval()
+    batch = rollout_batch()
+    del batch["observation.state"]
+    with pytest.raises(ValueError, match="observation.state"):
+        policy.select_action(batch)
+
+
+def test_missing_images_are_a_clear_config_error(text_encoder):
+    config = tiny_config(text_encoder)
+    config.input_features = {"observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,))}
+    with pytest.raises(ValueError, match=r"no `observation.image\*` feature"):
+        config.validate_features()
+
+
+@pytest.mark.parametrize("task", [None, "", ["open drawer", "  "]])
+def test_missing_instruction_is_a_clear_error(policy, task):
+    batch = training_batch(policy.config, batch_size=2)
+    if task is None:
+        del batch["task"]
+    else:
+        batch["task"] = task
+    with pytest.raises(ValueError, match="non-empty language instruction"):
+        policy.forward(batch)
+    preprocessor, _ = make_skilldiffuser_pre_post_processors(policy.config)
+    with pytest.raises(ValueError, match="non-empty language instruction"):
+        preprocessor(batch)
+
+
+def test_wrong_number_of_frames_is_a_clear_error(policy):
+    batch = training_batch(policy.config)
+    batch[IMAGE_KEY] = batch[IMAGE_KEY][:, :2]
+    with pytest.raises(ValueError, match="observation_delta_indices"):
+        policy.forward(batch)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"replan_every": 4}, "replan_every"),
+        ({"horizon": 5}, "multiple"),
+        ({"noise_scheduler_type": "PNDM"}, "noise_scheduler_type"),
+        ({"vision_backbone": "vit_b_16"}, "vision_backbone"),
+        ({"pretrained_backbone_weights": "ResNet18_Weights.IMAGENET1K_V1"}, "torchvision backbone"),
+        ({"condition_dropout": 1.0}, "condition_dropout"),
+    ],
+)
+def test_config_rejects_inconsistent_values(text_encoder, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        tiny_config(text_encoder, **overrides)
+
+
+def test_resnet_backbone_trains_from_scratch(text_encoder):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, vision_backbone="resnet18", image_size=32))
+    policy.train()
+    loss, _ = policy.forward(training_batch(policy.config, batch_size=2))
+    assert torch.isfinite(loss)
+
+
+def test_delta_indices_cover_history_and_plan(text_encoder):
+    config = tiny_config(text_encoder, n_obs_steps=2)
+    assert config.observation_delta_indices == [-1, 0, 1, 2, 3]
+    assert config.action_delta_indices == [0, 1, 2]
+    assert config.drop_n_last_frames == config.horizon - 1

@@ -1,0 +1,103 @@
+"""Tiny, fully local building blocks for the policy tests: text encoder, config, dataset."""
+
+from pathlib import Path
+
+import numpy as np
+from transformers import AutoTokenizer, BertConfig, BertModel
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
+from lerobot_skilldiffuser.text_encoder import resolve_text_encoder_path
+
+PACKAGED_ENCODER = "sentence-transformers/all-MiniLM-L6-v2"
+IMAGE_KEY = "observation.image"
+IMAGE_SHAPE = (3, 24, 24)
+STATE_DIM = 4
+ACTION_DIM = 3
+TASKS = ("open drawer", "turn faucet left")
+
+# Overrides that make every module tiny while keeping its structure.
+TINY_POLICY_OVERRIDES = {
+    "horizon": 4,
+    "replan_every": 3,
+    "image_size": 16,
+    "image_encoder_channels": (8, 8, 16, 16),
+    "image_encoder_mlp_dims": (32,),
+    "hidden_dim": 32,
+    "skill_predictor_heads": 2,
+    "skill_predictor_mlp_dim": 64,
+    "num_skills": 4,
+    "skill_code_dim": 8,
+    "unet_dim": 16,
+    "unet_dim_mults": (1, 2),
+    "unet_n_groups": 4,
+    "condition_mlp_dim": 32,
+    "num_train_timesteps": 10,
+    "inverse_dynamics_hidden_dims": (32,),
+    "planner_ema_update_every": 1,
+    "planner_ema_start_step": 2,
+}
+
+
+def make_tiny_text_encoder(directory: Path) -> Path:
+    """A randomly initialised 1-layer BERT with the packaged MiniLM tokenizer, saved to `directory`."""
+    tokenizer = AutoTokenizer.from_pretrained(resolve_text_encoder_path(PACKAGED_ENCODER))
+    config = BertConfig(
+        vocab_size=tokenizer.vocab_size,
+        hidden_size=16,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        intermediate_size=32,
+        max_position_embeddings=64,
+    )
+    BertModel(config).save_pretrained(directory)
+    tokenizer.save_pretrained(directory)
+    return directory
+
+
+def tiny_config(text_encoder: Path, **overrides) -> SkillDiffuserConfig:
+    return SkillDiffuserConfig(
+        device="cpu",
+        text_encoder_name=str(text_encoder),
+        input_features={
+            IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, IMAGE_SHAPE),
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+        **{**TINY_POLICY_OVERRIDES, **overrides},
+    )
+
+
+def tiny_policy_cli_args(text_encoder: Path) -> list[str]:
+    """The same tiny overrides as `--policy.*` flags for lerobot's CLIs."""
+    args = [f"--policy.text_encoder_name={text_encoder}"]
+    for key, value in TINY_POLICY_OVERRIDES.items():
+        value = "[" + ",".join(map(str, value)) + "]" if isinstance(value, tuple) else value
+        args.append(f"--policy.{key}={value}")
+    return args
+
+
+def make_tiny_dataset(root: Path, repo_id: str = "local/tiny", episodes: int = 4, frames: int = 10) -> Path:
+    """A LeRobotDataset v3 with a camera, a state, an action and two instructions."""
+    channels, height, width = IMAGE_SHAPE
+    features = {
+        IMAGE_KEY: {"dtype": "image", "shape": (height, width, channels), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
+        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
+    }
+    dataset = LeRobotDataset.create(repo_id=repo_id, fps=10, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(0)
+    for episode in range(episodes):
+        for _ in range(frames):
+            dataset.add_frame(
+                {
+                    IMAGE_KEY: rng.integers(0, 256, (height, width, channels), dtype=np.uint8),
+                    "observation.state": rng.standard_normal(STATE_DIM).astype(np.float32),
+                    "action": rng.uniform(-1, 1, ACTION_DIM).astype(np.float32),
+                    "task": TASKS[episode % len(TASKS)],
+                }
+            )
+        dataset.save_episode()
+    dataset.finalize()
+    return root
