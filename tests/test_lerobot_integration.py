@@ -1,0 +1,130 @@
+"""The policy through lerobot's own entry points: plugin discovery, lerobot-train, checkpoint reloads."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from tiny_setup import ACTION_DIM, make_tiny_dataset, make_tiny_text_encoder, tiny_policy_cli_args
+
+TRAIN_STEPS = 3
+LEROBOT_TRAIN = shutil.which("lerobot-train", path=os.path.dirname(sys.executable))
+
+
+def run(args: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
+    result = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+def run_python(code: str) -> str:
+    return run([sys.executable, "-c", textwrap.dedent(code)]).stdout
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny dataset and the checkpoint that a real `lerobot-train` run writes for it."""
+    root = tmp_path_factory.mktemp("integration")
+    text_encoder = make_tiny_text_encoder(root / "text_encoder")
+    dataset = make_tiny_dataset(root / "dataset")
+    output_dir = root / "train"
+    run(
+        [
+            LEROBOT_TRAIN,
+            "--policy.type=skilldiffuser",
+            "--dataset.repo_id=local/tiny",
+            f"--dataset.root={dataset}",
+            "--policy.push_to_hub=false",
+            f"--output_dir={output_dir}",
+            f"--steps={TRAIN_STEPS}",
+            f"--save_freq={TRAIN_STEPS}",
+            "--batch_size=4",
+            "--num_workers=0",
+            "--policy.device=cpu",
+            "--wandb.enable=false",
+            *tiny_policy_cli_args(text_encoder),
+        ]
+    )
+    checkpoint = output_dir / "checkpoints" / f"{TRAIN_STEPS:06d}" / "pretrained_model"
+    return {"dataset": dataset, "checkpoint": checkpoint, "root": root}
+
+
+def test_plugin_is_discovered_by_lerobot_in_a_fresh_process():
+    out = run_python(
+        """
+        from lerobot.utils.import_utils import register_third_party_plugins
+        register_third_party_plugins()
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class
+        assert "skilldiffuser" in PreTrainedConfig.get_known_choices()
+        print(get_policy_class("skilldiffuser").__name__)
+        """
+    )
+    assert out.strip().splitlines()[-1] == "SkillDiffuserPolicy"
+
+
+def test_lerobot_train_writes_a_complete_checkpoint(trained):
+    checkpoint = trained["checkpoint"]
+    for name in (
+        "config.json",
+        "model.safetensors",
+        "train_config.json",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    ):
+        assert (checkpoint / name).is_file(), name
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert config["type"] == "skilldiffuser"
+    steps = [step["registry_name"] for step in json.loads((checkpoint / "policy_preprocessor.json").read_text())["steps"]]
+    assert steps[0] == "skilldiffuser_instruction_check"
+
+
+def test_checkpoint_reloads_in_a_fresh_process_and_acts(trained):
+    out = run_python(
+        f"""
+        import torch
+        from lerobot.utils.import_utils import register_third_party_plugins
+        register_third_party_plugins()
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        path = {str(trained["checkpoint"])!r}
+        config = PreTrainedConfig.from_pretrained(path)
+        policy = get_policy_class(config.type).from_pretrained(path)
+        preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=path)
+        frame = LeRobotDataset("local/tiny", root={str(trained["dataset"])!r})[0]
+        observation = {{k: v for k, v in frame.items() if k.startswith("observation.")}}
+        observation["task"] = frame["task"]
+        action = postprocessor(policy.select_action(preprocessor(observation)))
+        print(tuple(action.shape), policy.current_skill.tolist())
+        """
+    )
+    shape, skill = out.strip().splitlines()[-1].split(") ")
+    assert shape + ")" == f"(1, {ACTION_DIM})"
+    assert 0 <= json.loads(skill)[0] < 4
+
+
+def test_fine_tuning_from_policy_path(trained):
+    output_dir = trained["root"] / "finetune"
+    run(
+        [
+            LEROBOT_TRAIN,
+            f"--policy.path={trained['checkpoint']}",
+            "--dataset.repo_id=local/tiny",
+            f"--dataset.root={trained['dataset']}",
+            "--policy.push_to_hub=false",
+            f"--output_dir={output_dir}",
+            "--steps=1",
+            "--save_freq=1",
+            "--batch_size=4",
+            "--num_workers=0",
+            "--wandb.enable=false",
+        ]
+    )
+    assert (output_dir / "checkpoints" / "000001" / "pretrained_model" / "model.safetensors").is_file()
