@@ -26,6 +26,7 @@ from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .configuration_skilldiffuser import SkillDiffuserConfig
+from .hub import build_model_card
 from .nn_utils import make_mlp
 from .planner import SkillConditionedPlanner, make_noise_scheduler
 from .skills import SkillCodebook, SkillPredictor
@@ -70,6 +71,10 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
             keys.append(OBS_STATE)
         return keys
 
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """A SkillDiffuser card (paper, data, command, codebook usage, eval results), rendered offline."""
+        return build_model_card(self, cfg=cfg, dataset_meta=dataset_meta)
+
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """Training loss on a batch of chunks; see `SkillDiffuserModel.compute_loss` for shapes."""
         return self.model.compute_loss(batch)
@@ -101,11 +106,20 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
         return self._plan(history, _tasks(batch), noise, skill_index)
 
     @torch.no_grad()
-    def select_action(self, batch: dict[str, Tensor | list[str]], noise: Tensor | None = None) -> Tensor:
-        """Next action (B, action_dim); replans when the queue of the current plan is empty."""
+    def select_action(
+        self, batch: dict[str, Tensor | list[str]], noise: Tensor | None = None, skill_index: Tensor | None = None
+    ) -> Tensor:
+        """Next action (B, action_dim); replans when the queue of the current plan is empty.
+
+        Args:
+            batch: current observations and `task` strings; pushed onto the observation history.
+            noise: optional initial plan noise (B, horizon, hidden_dim) for a new plan.
+            skill_index: optional (B,) skill indices that a new plan uses instead of the predicted
+                skill; passing them at every step forces the skill of every plan of the episode.
+        """
         history = self._push_history(batch)
         if len(self._queues[ACTION]) == 0:
-            actions = self._plan(history, _tasks(batch), noise, skill_index=None)  # (B, H - 1, A)
+            actions = self._plan(history, _tasks(batch), noise, skill_index)  # (B, H - 1, A)
             self._queues[ACTION].extend(actions[:, : self.config.replan_every].transpose(0, 1))
         return self._queues[ACTION].popleft()
 

@@ -103,6 +103,12 @@ class SkillCodebook(nn.Module):
         """(K, code_dim) current codebook."""
         return self.vq.codebook
 
+    def assignment_shares(self) -> list[float]:
+        """Share of the EMA-counted assignments held by each skill (sums to 1 once trained)."""
+        cluster_size = self.vq._codebook.cluster_size.flatten().clamp_min(0)  # (K,)
+        total = cluster_size.sum()
+        return (cluster_size / total if total > 0 else cluster_size).tolist()
+
     def usage(self, indices: Tensor) -> dict[str, float]:
         """Perplexity and number of distinct codes among the given skill indices (B,)."""
         counts = torch.bincount(indices.flatten(), minlength=self.num_skills).float()

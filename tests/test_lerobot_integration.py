@@ -1,57 +1,14 @@
 """The policy through lerobot's own entry points: plugin discovery, lerobot-train, checkpoint reloads."""
 
 import json
-import os
-import shutil
-import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
-import pytest
-
-from tiny_setup import ACTION_DIM, make_tiny_dataset, make_tiny_text_encoder, tiny_policy_cli_args
-
-TRAIN_STEPS = 3
-LEROBOT_TRAIN = shutil.which("lerobot-train", path=os.path.dirname(sys.executable))
-
-
-def run(args: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
-    result = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env={**os.environ, "HF_HUB_OFFLINE": "1"})
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result
+from tiny_setup import ACTION_DIM, LEROBOT_TRAIN, lerobot_train_args, run_command
 
 
 def run_python(code: str) -> str:
-    return run([sys.executable, "-c", textwrap.dedent(code)]).stdout
-
-
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A tiny dataset and the checkpoint that a real `lerobot-train` run writes for it."""
-    root = tmp_path_factory.mktemp("integration")
-    text_encoder = make_tiny_text_encoder(root / "text_encoder")
-    dataset = make_tiny_dataset(root / "dataset")
-    output_dir = root / "train"
-    run(
-        [
-            LEROBOT_TRAIN,
-            "--policy.type=skilldiffuser",
-            "--dataset.repo_id=local/tiny",
-            f"--dataset.root={dataset}",
-            "--policy.push_to_hub=false",
-            f"--output_dir={output_dir}",
-            f"--steps={TRAIN_STEPS}",
-            f"--save_freq={TRAIN_STEPS}",
-            "--batch_size=4",
-            "--num_workers=0",
-            "--policy.device=cpu",
-            "--wandb.enable=false",
-            *tiny_policy_cli_args(text_encoder),
-        ]
-    )
-    checkpoint = output_dir / "checkpoints" / f"{TRAIN_STEPS:06d}" / "pretrained_model"
-    return {"dataset": dataset, "checkpoint": checkpoint, "root": root}
+    return run_command([sys.executable, "-c", textwrap.dedent(code)]).stdout
 
 
 def test_plugin_is_discovered_by_lerobot_in_a_fresh_process():
@@ -111,20 +68,13 @@ def test_checkpoint_reloads_in_a_fresh_process_and_acts(trained):
 
 
 def test_fine_tuning_from_policy_path(trained):
-    output_dir = trained["root"] / "finetune"
-    run(
+    output_dir = trained["output_dir"].parent / "finetune"
+    run_command(
         [
             LEROBOT_TRAIN,
             f"--policy.path={trained['checkpoint']}",
-            "--dataset.repo_id=local/tiny",
-            f"--dataset.root={trained['dataset']}",
             "--policy.push_to_hub=false",
-            f"--output_dir={output_dir}",
-            "--steps=1",
-            "--save_freq=1",
-            "--batch_size=4",
-            "--num_workers=0",
-            "--wandb.enable=false",
+            *lerobot_train_args(trained["dataset"], output_dir, steps=1),
         ]
     )
     assert (output_dir / "checkpoints" / "000001" / "pretrained_model" / "model.safetensors").is_file()

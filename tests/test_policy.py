@@ -9,14 +9,9 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
-from tiny_setup import ACTION_DIM, IMAGE_KEY, IMAGE_SHAPE, STATE_DIM, TASKS, make_tiny_text_encoder, tiny_config
+from tiny_setup import ACTION_DIM, IMAGE_KEY, IMAGE_SHAPE, STATE_DIM, TASKS, tiny_config
 
 BATCH = 4
-
-
-@pytest.fixture(scope="session")
-def text_encoder(tmp_path_factory):
-    return make_tiny_text_encoder(tmp_path_factory.mktemp("text_encoder"))
 
 
 @pytest.fixture

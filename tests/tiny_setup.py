@@ -1,5 +1,9 @@
 """Tiny, fully local building blocks for the policy tests: text encoder, config, dataset."""
 
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +20,8 @@ IMAGE_SHAPE = (3, 24, 24)
 STATE_DIM = 4
 ACTION_DIM = 3
 TASKS = ("open drawer", "turn faucet left")
+TRAIN_STEPS = 3
+LEROBOT_TRAIN = shutil.which("lerobot-train", path=os.path.dirname(sys.executable))
 
 # Overrides that make every module tiny while keeping its structure.
 TINY_POLICY_OVERRIDES = {
@@ -101,3 +107,43 @@ def make_tiny_dataset(root: Path, repo_id: str = "local/tiny", episodes: int = 4
         dataset.save_episode()
     dataset.finalize()
     return root
+
+
+def run_command(args: list[str], env: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run a command offline; fail the test with the end of its output if it fails."""
+    full_env = {**os.environ, "HF_HUB_OFFLINE": "1", **(env or {})}
+    result = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=full_env)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+def lerobot_train_args(dataset: Path, output_dir: Path, steps: int = TRAIN_STEPS) -> list[str]:
+    """Flags of a short CPU lerobot-train run on the tiny dataset, without the policy choice."""
+    return [
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={dataset}",
+        f"--output_dir={output_dir}",
+        f"--steps={steps}",
+        f"--save_freq={steps}",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--wandb.enable=false",
+    ]
+
+
+def train_tiny_checkpoint(root: Path, text_encoder: Path) -> dict[str, Path]:
+    """Train the tiny policy with the real lerobot-train; return the dataset and checkpoint dirs."""
+    dataset = make_tiny_dataset(root / "dataset")
+    output_dir = root / "train"
+    run_command(
+        [
+            LEROBOT_TRAIN,
+            "--policy.type=skilldiffuser",
+            "--policy.push_to_hub=false",
+            "--policy.device=cpu",
+            *lerobot_train_args(dataset, output_dir),
+            *tiny_policy_cli_args(text_encoder),
+        ]
+    )
+    checkpoint = output_dir / "checkpoints" / f"{TRAIN_STEPS:06d}" / "pretrained_model"
+    return {"dataset": dataset, "checkpoint": checkpoint, "output_dir": output_dir}

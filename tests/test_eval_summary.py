@@ -1,0 +1,81 @@
+"""eval_info.json -> success table, bar chart, and the model card's evaluation section."""
+
+import json
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from lerobot_skilldiffuser.eval_summary import load_success_rows, markdown_table
+from lerobot_skilldiffuser.hub import build_model_card
+from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
+from tiny_setup import tiny_config
+
+SUMMARY = [sys.executable, "-m", "lerobot_skilldiffuser.eval_summary"]
+
+
+def eval_info(successes: dict[tuple[str, int], list[bool]]) -> dict:
+    """A minimal eval_info.json in lerobot-eval's layout."""
+    per_task, groups = [], {}
+    for (group, task_id), results in successes.items():
+        per_task.append({"task_group": group, "task_id": task_id, "metrics": {"successes": results}})
+        groups.setdefault(group, []).extend(results)
+    every = [s for results in successes.values() for s in results]
+    per_group = {g: {"pc_success": 100 * sum(r) / len(r), "n_episodes": len(r)} for g, r in groups.items()}
+    return {"per_task": per_task, "per_group": per_group, "overall": {"pc_success": 100 * sum(every) / len(every), "n_episodes": len(every)}}
+
+
+@pytest.fixture
+def eval_info_path(tmp_path):
+    path = tmp_path / "eval" / "eval_info.json"
+    path.parent.mkdir()
+    info = eval_info({("drawer-open-v3", 0): [True, False], ("reach-v3", 0): [True, True], ("reach-v3", 1): [False, False]})
+    path.write_text(json.dumps(info))
+    return path
+
+
+def test_rows_are_tasks_then_group_means_then_overall(eval_info_path):
+    rows = load_success_rows(eval_info_path)
+    assert [(r.task, r.pc_success, r.n_episodes, r.aggregate) for r in rows] == [
+        ("drawer-open-v3/0", 50.0, 2, False),
+        ("reach-v3/0", 100.0, 2, False),
+        ("reach-v3/1", 0.0, 2, False),
+        ("reach-v3 (mean)", 50.0, 4, True),
+        ("overall", 50.0, 6, True),
+    ]
+    assert "| reach-v3/0 | 100.0 | 2 |" in markdown_table(rows)
+
+
+def test_cli_writes_table_and_chart(eval_info_path, tmp_path):
+    out = tmp_path / "summary"
+    result = subprocess.run([*SUMMARY, f"--eval_info={eval_info_path}", f"--output_dir={out}"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert (out / "success_table.md").read_text().splitlines()[-1] == "| overall | 50.0 | 6 |"
+    assert (out / "success_chart.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| overall | 50.0 | 6 |" in result.stdout
+
+
+@pytest.mark.parametrize("content", [None, "not json", '{"per_task": []}'])
+def test_cli_rejects_bad_input_in_one_line(tmp_path, content):
+    path = tmp_path / "eval_info.json"
+    if content is not None:
+        path.write_text(content)
+    result = subprocess.run([*SUMMARY, f"--eval_info={path}"], capture_output=True, text=True)
+    assert result.returncode != 0
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+    assert str(path) in result.stderr
+
+
+def test_model_card_reports_eval_results_when_known(eval_info_path, text_encoder):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, repo_id="someone/tiny"))
+    cfg = SimpleNamespace(
+        dataset=SimpleNamespace(repo_id="local/tiny"), output_dir=eval_info_path.parent.parent,
+        steps=3, batch_size=4, seed=0, optimizer=None,
+    )
+    card = str(build_model_card(policy, cfg=cfg))
+    assert "From `eval/eval_info.json`" in card
+    assert "| drawer-open-v3/0 | 50.0 | 2 |" in card and "| overall | 50.0 | 6 |" in card
+    assert "Not evaluated yet" not in card
