@@ -1,0 +1,40 @@
+"""The paper's training configs load through lerobot's own parser and train."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tiny_setup import LEROBOT_TRAIN, run_command
+
+CONFIGS = Path(__file__).parent.parent / "configs"
+
+
+@pytest.mark.parametrize("name", ["lorel_sawyer", "mt10"])
+def test_paper_config_trains_two_steps(name, trained, text_encoder, tmp_path):
+    config_path = CONFIGS / f"{name}.json"
+    paper = json.loads(config_path.read_text())
+    output_dir = tmp_path / "train"
+    run_command(
+        [
+            LEROBOT_TRAIN,
+            f"--config_path={config_path}",
+            "--dataset.repo_id=local/tiny",
+            f"--dataset.root={trained['dataset']}",
+            f"--output_dir={output_dir}",
+            "--steps=2",
+            "--save_freq=2",
+            "--batch_size=2",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            "--policy.device=cpu",
+            # The paper's distilbert would need the Hub; the rest of the model is full size.
+            f"--policy.text_encoder_name={text_encoder}",
+        ]
+    )
+    saved = json.loads((output_dir / "checkpoints" / "000002" / "pretrained_model" / "train_config.json").read_text())
+    for key, value in paper["policy"].items():
+        if key != "text_encoder_name":
+            assert saved["policy"][key] == value, key
+    assert saved["batch_size"] == 2 and saved["steps"] == 2  # CLI overrides win over the file
+    assert saved["scheduler"]["num_warmup_steps"] == paper["policy"]["scheduler_warmup_steps"]
