@@ -17,17 +17,23 @@ class LorelConvEncoder(nn.Module):
 
     def __init__(self, config: SkillDiffuserConfig, in_channels: int):
         super().__init__()
-        kernel = config.image_encoder_kernel_size
+        kernel, padding = config.image_encoder_kernel_size, (config.image_encoder_kernel_size - 1) // 2
         layers: list[nn.Module] = []
+        size = config.image_size
         for i, out_channels in enumerate(config.image_encoder_channels):
             # Strides alternate 2, 1; padding (k - 1) // 2 gives the paper's 1024 features at 64x64.
             stride = 2 if i % 2 == 0 else 1
-            layers += [nn.Conv2d(in_channels, out_channels, kernel, stride, padding=(kernel - 1) // 2), nn.ReLU()]
+            layers += [nn.Conv2d(in_channels, out_channels, kernel, stride, padding), nn.ReLU()]
             in_channels = out_channels
+            size = (size + 2 * padding - kernel) // stride + 1
+            if size < 1:
+                raise ValueError(
+                    f"`image_size={config.image_size}` is too small for {len(config.image_encoder_channels)} conv "
+                    f"layers: layer {i + 1} has no output pixel left. Use larger images or fewer "
+                    "`image_encoder_channels`."
+                )
         self.convs = nn.Sequential(*layers)
-        with torch.no_grad():
-            probe = torch.zeros(1, layers[0].in_channels, config.image_size, config.image_size)
-            flat_dim = self.convs(probe).numel()
+        flat_dim = in_channels * size * size
         self.mlp = make_mlp([flat_dim, *config.image_encoder_mlp_dims, config.hidden_dim])
 
     def forward(self, images: Tensor) -> Tensor:

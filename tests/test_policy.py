@@ -9,6 +9,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
+from lerobot_skilldiffuser.vision import LorelConvEncoder
 from tiny_setup import ACTION_DIM, IMAGE_KEY, IMAGE_SHAPE, STATE_DIM, TASKS, tiny_config
 
 BATCH = 4
@@ -341,3 +342,21 @@ def test_delta_indices_cover_history_and_plan(text_encoder):
     assert config.observation_delta_indices == [-1, 0, 1, 2, 3]
     assert config.action_delta_indices == [0, 1, 2]
     assert config.drop_n_last_frames == config.horizon - 1
+
+
+def test_lorel_conv_encoder_has_the_paper_shape_at_64px(text_encoder):
+    config = SkillDiffuserConfig(
+        device="cpu",
+        text_encoder_name=str(text_encoder),
+        input_features={IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, 64, 64))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    )
+    encoder = LorelConvEncoder(config, in_channels=3)
+    assert encoder.mlp[0].in_features == 1024  # 256 channels x 2 x 2 after 8 convs
+    assert [m.out_features for m in encoder.mlp if isinstance(m, torch.nn.Linear)] == [512, 512, 512, 512, 128]
+    assert encoder(torch.rand(2, 3, 64, 64)).shape == (2, 128)
+
+
+def test_too_small_images_for_the_conv_stack_are_a_clear_error(text_encoder):
+    with pytest.raises(ValueError, match="too small for 4 conv layers"):
+        SkillDiffuserPolicy(tiny_config(text_encoder, image_size=4))
