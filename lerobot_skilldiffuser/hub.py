@@ -11,7 +11,6 @@ from importlib.resources import files
 from pathlib import Path
 
 from huggingface_hub import ModelCard, ModelCardData
-
 from lerobot.policies.pretrained import _build_card_context
 
 from .eval_summary import load_success_rows

@@ -18,12 +18,11 @@ from collections import deque
 
 import torch
 import torch.nn.functional as F  # noqa: N812
-from torch import Tensor, nn
-
 from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor, nn
 
 from .configuration_skilldiffuser import SkillDiffuserConfig
 from .hub import build_model_card

@@ -3,9 +3,8 @@
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 from einops import rearrange
-from torch import Tensor, nn
-
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionConv1dBlock, DiffusionSinusoidalPosEmb
+from torch import Tensor, nn
 
 from .configuration_skilldiffuser import SkillDiffuserConfig
 

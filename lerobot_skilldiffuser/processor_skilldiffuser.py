@@ -10,7 +10,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-
 from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
     EnvTransition,

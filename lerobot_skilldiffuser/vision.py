@@ -4,9 +4,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 import torchvision
 from einops import rearrange
-from torch import Tensor, nn
-
 from lerobot.utils.constants import OBS_STATE
+from torch import Tensor, nn
 
 from .configuration_skilldiffuser import LOREL_CONV_BACKBONE, SkillDiffuserConfig
 from .nn_utils import make_mlp

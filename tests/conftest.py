@@ -1,6 +1,11 @@
-"""Shared fixtures: a tiny local text encoder and a tiny checkpoint trained by lerobot-train."""
+"""Shared test setup: headless rendering, a tiny local text encoder, a tiny lerobot-train checkpoint."""
+
+import os
 
 import pytest
+
+# Headless rendering for every MuJoCo env in the tests, lerobot's own included (read at the first frame).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 from tiny_setup import make_tiny_text_encoder, train_tiny_checkpoint
 

@@ -1,7 +1,6 @@
 """Two-process CPU training through the real lerobot-train (torchrun): the skill codebook and the
 weights end identical on both ranks."""
 
-import os
 import sys
 from pathlib import Path
 

@@ -4,8 +4,8 @@ import copy
 
 import pytest
 import torch
-
 from lerobot.configs.types import FeatureType, PolicyFeature
+
 from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors

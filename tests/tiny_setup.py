@@ -7,10 +7,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from transformers import AutoTokenizer, BertConfig, BertModel
-
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from transformers import AutoTokenizer, BertConfig, BertModel
+
 from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
 from lerobot_skilldiffuser.text_encoder import resolve_text_encoder_path
 

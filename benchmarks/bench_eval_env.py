@@ -1,0 +1,57 @@
+"""Evaluation env speed: lerobot's Meta-World env against our `mt10` env, measured in one run.
+
+    MUJOCO_GL=egl python benchmarks/bench_eval_env.py [--task=reach-v3] [--steps=50]
+
+Steps each env with zero actions and prints the env steps per second (each step renders the
+observation frame) and the ratios against lerobot's env. Our env is timed at lerobot's 480x480
+and at the converter's default 128x128, with and without fast rendering (no shadow map, no
+multisampling), so that the effect of each choice shows.
+"""
+
+import argparse
+import os
+import time
+
+import numpy as np
+from lerobot.envs.configs import EnvConfig
+from lerobot.envs.factory import make_env
+
+
+def steps_per_second(env_cfg: EnvConfig, task: str, steps: int) -> float:
+    env = make_env(env_cfg, n_envs=1)[task][0]
+    env.reset(seed=0)
+    env.step(np.zeros((1, 4), dtype=np.float32))  # the renderer is created on the first frames
+    start = time.perf_counter()
+    for _ in range(steps):
+        env.step(np.zeros((1, 4), dtype=np.float32))
+    rate = steps / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", default="reach-v3")
+    parser.add_argument("--steps", type=int, default=50)
+    args = parser.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import lerobot_skilldiffuser  # noqa: F401  (registers --env.type=mt10)
+
+    metaworld = EnvConfig.get_choice_class("metaworld")
+    mt10 = EnvConfig.get_choice_class("mt10")
+    variants = {
+        "lerobot metaworld, 480x480, shadows + 4x MSAA": metaworld(task=args.task),
+        "mt10, 480x480, shadows + 4x MSAA": mt10(task=args.task, image_size=480, fast_rendering=False),
+        "mt10, 480x480, fast rendering": mt10(task=args.task, image_size=480),
+        "mt10, 128x128, fast rendering (default)": mt10(task=args.task, image_size=128),
+    }
+    print(f"task {args.task}, {args.steps} steps per env, MUJOCO_GL={os.environ['MUJOCO_GL']}")
+    baseline = None
+    for name, env_cfg in variants.items():
+        rate = steps_per_second(env_cfg, args.task, args.steps)
+        baseline = baseline or rate
+        print(f"{name:48s} {rate:7.1f} steps/s  ({rate / baseline:.1f}x lerobot's env)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Converters from LOReL and Meta-World MT10 demos to LeRobotDataset v3."""

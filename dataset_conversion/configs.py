@@ -1,0 +1,121 @@
+"""Command-line configs of `skilldiffuser-convert`, one dataclass per subcommand.
+
+draccus builds each subcommand's `--help` from these fields and the comment above each one. The
+module imports nothing heavy, so that `--help` and option errors come back at once.
+"""
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from dataset_conversion.mt10_tasks import Instructions
+
+# Type aliases, not inline `Literal[...]`: draccus only finds a field's help comment when the
+# annotation has no quotes in it.
+Robot = Literal["sawyer", "franka"]
+
+
+def _check_repo_id(repo_id: str) -> None:
+    owner, _, name = repo_id.partition("/")
+    if not owner or not name or "/" in name:
+        raise ValueError(f"--repo_id={repo_id!r}: expected USER/NAME, for example me/lorel_sawyer")
+
+
+def _check_positive(option: str, value: int | None) -> None:
+    if value is not None and value < 1:
+        raise ValueError(f"--{option}={value}: expected a positive integer")
+
+
+@dataclass
+class LorelConvertConfig:
+    """Convert the LOReL dataset (data.hdf5 + labels.csv) into a LeRobotDataset v3."""
+
+    # LOReL HDF5 file with the keys sim/ims, sim/actions and sim/state.
+    hdf5: Path
+    # LOReL labels.csv: `Episode Number` and `Text Description` (franka: `Text Description 1`, `... 2`).
+    labels: Path
+    # Dataset id USER/NAME, stored in the metadata and used by --push_to_hub.
+    repo_id: str
+    # Output directory. It must not exist, unless --overwrite is given.
+    root: Path
+    # Source robot: sawyer (simulated, RGB) or franka (real, 4 RGB views stacked in 12 channels).
+    robot: Robot = "sawyer"
+    # Keep the episodes labelled NaN/empty, "...nothing..." or "...wave..." that are dropped by default.
+    keep_all_labels: bool = False
+    # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.
+    use_videos: bool = False
+    # Read only the first N source episodes (before label filtering). Default: all.
+    max_episodes: int | None = None
+    # Source episodes read from the HDF5 file at a time; peak memory grows with it, not with file size.
+    chunk_episodes: int = 32
+    # Threads encoding PNG frames in the background (0: encode in the main thread).
+    image_writer_threads: int = 4
+    # Replace an existing LeRobot dataset at --root (only once the new one is complete).
+    overwrite: bool = False
+    # Upload the dataset and its dataset card to the Hugging Face Hub under --repo_id.
+    push_to_hub: bool = False
+    # Create the Hub repository as private.
+    private: bool = False
+    # License id written to the dataset card. The LOReL release states no license.
+    license: str = "other"
+
+    def __post_init__(self):
+        _check_repo_id(self.repo_id)
+        _check_positive("max_episodes", self.max_episodes)
+        _check_positive("chunk_episodes", self.chunk_episodes)
+        if self.image_writer_threads < 0:
+            raise ValueError(f"--image_writer_threads={self.image_writer_threads}: expected 0 or more")
+
+
+@dataclass
+class Mt10ConvertConfig:
+    """Collect Meta-World MT10 demos from metaworld's scripted experts into a LeRobotDataset v3."""
+
+    # Dataset id USER/NAME, stored in the metadata and used by --push_to_hub.
+    repo_id: str
+    # Output directory. It must not exist, unless --overwrite is given.
+    root: Path
+    # "all" for the ten MT10 tasks, or a comma-separated list of them (e.g. reach-v3,push-v3).
+    tasks: str = "all"
+    # Episodes kept per task.
+    episodes_per_task: int = 100
+    # Height and width of the stored camera frames.
+    image_size: int = 128
+    # Task strings: "paper" (SkillDiffuser's Table 8) or "lerobot" (what lerobot-eval feeds the policy).
+    instructions: Instructions = "paper"
+    # Seed from which every rollout's seed is derived; the dataset does not depend on --workers.
+    seed: int = 0
+    # Rollout processes.
+    workers: int = 1
+    # Steps after which a rollout stops and counts as failed (metaworld allows at most 500).
+    max_episode_steps: int = 500
+    # Rollouts tried, each with its own seed, before an episode slot is given up.
+    attempts_per_episode: int = 5
+    # Keep every first rollout, successful or not, instead of retrying failures.
+    keep_failed: bool = False
+    # Render without shadows and multisampling: several times faster on a CPU renderer.
+    fast_rendering: bool = True
+    # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.
+    use_videos: bool = False
+    # Threads encoding PNG frames in the background (0: encode in the main thread).
+    image_writer_threads: int = 4
+    # Replace an existing LeRobot dataset at --root (only once the new one is complete).
+    overwrite: bool = False
+    # Upload the dataset and its dataset card to the Hugging Face Hub under --repo_id.
+    push_to_hub: bool = False
+    # Create the Hub repository as private.
+    private: bool = False
+    # License id written to the dataset card (Meta-World is MIT-licensed).
+    license: str = "mit"
+
+    def __post_init__(self):
+        _check_repo_id(self.repo_id)
+        _check_positive("episodes_per_task", self.episodes_per_task)
+        _check_positive("image_size", self.image_size)
+        _check_positive("workers", self.workers)
+        _check_positive("max_episode_steps", self.max_episode_steps)
+        _check_positive("attempts_per_episode", self.attempts_per_episode)
+        if self.seed < 0:
+            raise ValueError(f"--seed={self.seed}: expected 0 or more")
+        if self.image_writer_threads < 0:
+            raise ValueError(f"--image_writer_threads={self.image_writer_threads}: expected 0 or more")

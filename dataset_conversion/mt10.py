@@ -1,0 +1,264 @@
+"""`skilldiffuser-convert mt10`: Meta-World MT10 scripted-expert demos to a LeRobotDataset v3.
+
+Each episode is one rollout of metaworld's scripted expert, observed as lerobot's MetaworldEnv
+observes it (see mt10_rendering.py), up to and including the action that solved the task:
+    observation.image   (S, S, 3) uint8, camera corner2, S = --image_size
+    observation.state   (4,) float32, agent_pos: hand x, y, z, gripper opening
+    action              (4,) float32 in [-1, 1]: hand dx, dy, dz, gripper (+1 closes)
+    task                the task's instruction, from --instructions
+"""
+
+import dataclasses
+import logging
+import multiprocessing
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.envs.metaworld import TASK_POLICY_MAPPING
+from lerobot.utils.utils import SuppressProgressBars
+from tqdm import tqdm
+
+from dataset_conversion.configs import Mt10ConvertConfig
+from dataset_conversion.errors import ConversionInputError
+from dataset_conversion.mt10_rendering import CAMERA_NAME, CORNER2_POSITION
+from dataset_conversion.mt10_rollout import SlotResult, SlotSpec, collect_slot, init_worker
+from dataset_conversion.mt10_tasks import FPS, MAX_EPISODE_STEPS, MT10_TASKS, instruction, parse_tasks
+from dataset_conversion.output import (
+    REPORT_FILE,
+    WRITE_ONLY_VIDEO_BACKEND,
+    check_output_root,
+    push_dataset,
+    staged_output,
+    write_report,
+)
+
+logger = logging.getLogger(__name__)
+
+ALL_TASKS = "all"
+ROBOT_TYPE = "sawyer"
+IMAGE_NAMES = ["height", "width", "channels"]
+STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
+ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
+
+
+@dataclass
+class TaskTally:
+    attempts: int = 0
+    successes: int = 0
+    episodes: int = 0  # kept
+    slots_given_up: int = 0
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.attempts
+
+
+@dataclass
+class Collection:
+    tallies: dict[str, TaskTally]  # per task
+    episodes: list[dict]  # per LeRobot episode: its task, slot and env seed
+
+
+def resolve_tasks(tasks: str) -> list[str]:
+    try:
+        return parse_tasks(tasks, ALL_TASKS)
+    except ValueError as error:
+        raise ConversionInputError(f"--tasks={tasks}: {error}") from None
+
+
+def mt10_features(image_size: int, use_videos: bool) -> dict[str, dict]:
+    return {
+        "observation.image": {
+            "dtype": "video" if use_videos else "image",
+            "shape": (image_size, image_size, 3),
+            "names": IMAGE_NAMES,
+        },
+        "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": STATE_NAMES},
+        "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": ACTION_NAMES},
+    }
+
+
+def slot_specs(cfg: Mt10ConvertConfig, tasks: list[str]) -> list[SlotSpec]:
+    return [
+        SlotSpec(
+            task=task,
+            task_index=MT10_TASKS.index(task),
+            slot=slot,
+            seed=cfg.seed,
+            expert=TASK_POLICY_MAPPING[task],
+            image_size=cfg.image_size,
+            fast_rendering=cfg.fast_rendering,
+            max_steps=cfg.max_episode_steps,
+            max_attempts=cfg.attempts_per_episode,
+            keep_failed=cfg.keep_failed,
+        )
+        for task in tasks
+        for slot in range(cfg.episodes_per_task)
+    ]
+
+
+def convert_mt10(cfg: Mt10ConvertConfig) -> None:
+    check_output_root(cfg.root, cfg.overwrite)
+    tasks = resolve_tasks(cfg.tasks)
+    if cfg.max_episode_steps > MAX_EPISODE_STEPS:
+        raise ConversionInputError(
+            f"--max_episode_steps={cfg.max_episode_steps}: metaworld allows at most {MAX_EPISODE_STEPS}"
+        )
+    specs = slot_specs(cfg, tasks)
+
+    start = time.perf_counter()
+    with staged_output(cfg.root, cfg.overwrite) as dataset_root:
+        dataset = LeRobotDataset.create(
+            repo_id=cfg.repo_id,
+            fps=FPS,
+            features=mt10_features(cfg.image_size, cfg.use_videos),
+            root=dataset_root,
+            robot_type=ROBOT_TYPE,
+            use_videos=cfg.use_videos,
+            image_writer_threads=cfg.image_writer_threads,
+            video_backend=WRITE_ONLY_VIDEO_BACKEND,
+        )
+        try:
+            # Spawned, not forked: this process holds torch's threads. Workers ignore Ctrl-C and
+            # are terminated with the pool, so that only this process reports the interruption.
+            context = multiprocessing.get_context("spawn")
+            with SuppressProgressBars(), context.Pool(cfg.workers, initializer=init_worker) as pool:
+                collection = _write_episodes(dataset, cfg, tasks, pool.imap(collect_slot, specs), len(specs))
+        finally:  # on errors and Ctrl-C too: it stops the image-writer threads before staging is deleted
+            dataset.finalize()
+        if dataset.meta.total_episodes == 0:
+            raise ConversionInputError(
+                "no rollout succeeded; raise --attempts_per_episode or --max_episode_steps, or pass --keep_failed"
+            )
+        write_report(dataset_root, _report(cfg, tasks, collection))
+    minutes = (time.perf_counter() - start) / 60
+    _log_tallies(collection.tallies)
+    logger.info(
+        "Wrote %d episodes, %d frames, to %s in %.1f min (%.1f episodes/min)",
+        dataset.meta.total_episodes,
+        dataset.meta.total_frames,
+        cfg.root,
+        minutes,
+        dataset.meta.total_episodes / minutes,
+    )
+    if cfg.push_to_hub:
+        description = card_description(cfg, collection.tallies)
+        push_dataset(cfg.repo_id, cfg.root, description, ["metaworld", "mt10"], cfg.license, cfg.private)
+
+
+def _write_episodes(
+    dataset: LeRobotDataset,
+    cfg: Mt10ConvertConfig,
+    tasks: list[str],
+    results: Iterable[SlotResult],
+    num_slots: int,
+) -> Collection:
+    """Save the kept rollouts in slot order (task by task), whichever worker made them."""
+    collection = Collection(tallies={task: TaskTally() for task in tasks}, episodes=[])
+    with tqdm(total=num_slots, unit="episode", desc="Collecting") as progress:
+        for result in results:
+            tally = collection.tallies[result.spec.task]
+            tally.attempts += result.attempts
+            tally.successes += result.successes
+            progress.update()
+            if result.episode is None:
+                tally.slots_given_up += 1
+                continue
+            task = instruction(result.spec.task, cfg.instructions)
+            for image, state, action in zip(
+                result.episode.images, result.episode.states, result.episode.actions, strict=True
+            ):
+                dataset.add_frame(
+                    {"observation.image": image, "observation.state": state, "action": action, "task": task}
+                )
+            dataset.save_episode()
+            tally.episodes += 1
+            collection.episodes.append(
+                {"task": result.spec.task, "slot": result.spec.slot, "seed": result.episode.seed}
+            )
+    return collection
+
+
+def _log_tallies(tallies: dict[str, TaskTally]) -> None:
+    logger.info("Scripted-expert success rate per task (successful rollouts / rollouts):")
+    for task, tally in tallies.items():
+        given_up = f", {tally.slots_given_up} slots given up" if tally.slots_given_up else ""
+        logger.info(
+            "  %-24s %5.1f%% (%d/%d), %d episodes kept%s",
+            task,
+            100 * tally.success_rate,
+            tally.successes,
+            tally.attempts,
+            tally.episodes,
+            given_up,
+        )
+
+
+def _rendering(cfg: Mt10ConvertConfig) -> str:
+    quality = (
+        "shadows and multisampling off (`model.vis.quality.shadowsize = 0`, `offsamples = 0`)"
+        if cfg.fast_rendering
+        else "the scenes' own shadows (4096 shadow map) and 4x multisampling"
+    )
+    return (
+        f"camera `{CAMERA_NAME}` moved to {CORNER2_POSITION} and flipped on both axes as in lerobot's "
+        f"MetaworldEnv, rendered at {cfg.image_size}x{cfg.image_size} with {quality}"
+    )
+
+
+def _report(cfg: Mt10ConvertConfig, tasks: list[str], collection: Collection) -> dict:
+    return {
+        "converter": "skilldiffuser-convert mt10",
+        "options": dataclasses.asdict(cfg),
+        "fps": FPS,
+        "rendering": _rendering(cfg),
+        "instructions": {task: instruction(task, cfg.instructions) for task in tasks},
+        "rollout_seed": "numpy SeedSequence([seed, MT10 task index, slot, attempt]).generate_state(1)[0]",
+        "tasks": {
+            task: {**dataclasses.asdict(tally), "success_rate": tally.success_rate}
+            for task, tally in collection.tallies.items()
+        },
+        "episodes": collection.episodes,
+    }
+
+
+def card_description(cfg: Mt10ConvertConfig, tallies: dict[str, TaskTally]) -> str:
+    """The dataset card's description: source, rendering, filtering, expert success rates."""
+    if cfg.keep_failed:
+        kept = "every first rollout, successful or not"
+    else:
+        kept = (
+            "successful rollouts only; a failed rollout was retried with a new seed, "
+            f"up to {cfg.attempts_per_episode} rollouts per episode"
+        )
+    source = "SkillDiffuser's Table 8" if cfg.instructions == "paper" else "lerobot's TASK_DESCRIPTIONS"
+    rows = [
+        f"| {task} | {instruction(task, cfg.instructions)} | {100 * tally.success_rate:.1f}% "
+        f"({tally.successes}/{tally.attempts}) | {tally.episodes} |"
+        for task, tally in tallies.items()
+    ]
+    return "\n".join(
+        [
+            "Meta-World MT10 demonstrations by metaworld 3's scripted experts (`metaworld.policies`), "
+            "collected with `skilldiffuser-convert mt10` from the SkillDiffuser LeRobot plugin.",
+            "",
+            f"- **Observations**: {_rendering(cfg)}; `observation.state` is agent_pos (hand xyz, gripper "
+            "opening). `lerobot-eval --env.type=metaworld` observes the same way but at 480x480 with shadows "
+            "and multisampling: a policy resizes its inputs, and only `--fast_rendering=false` data share "
+            "that lighting.",
+            "- **Actions**: the expert's 4-d action clipped to [-1, 1], as the env clips it.",
+            f"- **Episodes**: {cfg.episodes_per_task} per task, at most {cfg.max_episode_steps} steps each, "
+            f"ending with the action that solved the task; {kept}. `{REPORT_FILE}` gives each episode's "
+            "task, slot and env seed.",
+            f"- **Instructions**: `--instructions={cfg.instructions}` ({source}).",
+            f"- **Seeds**: every rollout's env seed derives from `--seed={cfg.seed}`, the task, the slot and "
+            "the attempt, whatever the number of workers.",
+            f"- **fps**: {FPS} (metaworld's 5 MuJoCo steps of 2.5 ms per action).",
+            "",
+            "| task | instruction | expert success rate (successes/rollouts) | episodes |",
+            "|---|---|---|---|",
+            *rows,
+        ]
+    )

@@ -1,0 +1,98 @@
+"""Scripted-expert rollouts for one MT10 episode slot, run in worker processes.
+
+Each slot (task, slot index) tries up to `max_attempts` rollouts; attempt a of slot s of task t
+uses the env seed `rollout_seed(seed, t, s, a)`, so the collected data depend on `--seed` only,
+not on how many workers share the slots or in which order they finish. This module imports
+neither lerobot nor torch, which keeps spawned workers light.
+"""
+
+import signal
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from metaworld.policies.policy import Policy
+from metaworld.sawyer_xyz_env import SawyerXYZEnv
+
+from dataset_conversion.mt10_rendering import make_env, observe, reset_env
+
+ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # metaworld's and lerobot's action space
+
+
+@dataclass(frozen=True)
+class SlotSpec:
+    task: str
+    task_index: int  # the task's position in MT10, part of its rollout seeds
+    slot: int
+    seed: int  # the run's --seed
+    expert: type[Policy]
+    image_size: int
+    fast_rendering: bool
+    max_steps: int
+    max_attempts: int
+    keep_failed: bool
+
+
+@dataclass
+class Episode:
+    seed: int
+    success: bool
+    images: np.ndarray  # (T, H, W, 3) uint8, the frame before each action
+    states: np.ndarray  # (T, 4) float32, agent_pos before each action
+    actions: np.ndarray  # (T, 4) float32, in [-1, 1]
+
+
+@dataclass
+class SlotResult:
+    spec: SlotSpec
+    attempts: int
+    successes: int
+    episode: Episode | None  # None when every attempt failed
+
+
+def init_worker() -> None:
+    """Pool initializer: leave Ctrl-C to the parent, which terminates the pool."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Experts warn whenever an action exceeds [-1, 1]; run_expert clips them, as the env would.
+    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
+
+
+def rollout_seed(seed: int, task_index: int, slot: int, attempt: int) -> int:
+    return int(np.random.SeedSequence([seed, task_index, slot, attempt]).generate_state(1)[0])
+
+
+def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int) -> Episode:
+    """One rollout from reset(seed), until the task succeeds or `max_steps` (<= 500) actions were taken."""
+    raw_observation = reset_env(env, seed)
+    images, states, actions = [], [], []
+    success = False
+    for _ in range(max_steps):
+        observation = observe(env, raw_observation)
+        # The env clips both the hand motion and the gripper command to [-1, 1] anyway.
+        action = np.clip(expert.get_action(raw_observation), ACTION_LOW, ACTION_HIGH).astype(np.float32)
+        images.append(observation.image)
+        states.append(observation.agent_pos)
+        actions.append(action)
+        raw_observation, _, _, _, info = env.step(action)
+        success = bool(info["success"])
+        if success:
+            break
+    return Episode(seed, success, np.stack(images), np.stack(states), np.stack(actions))
+
+
+# One env per (task, size, rendering) in each worker process: building one takes about a second.
+_envs: dict[tuple[str, int, bool], SawyerXYZEnv] = {}
+
+
+def collect_slot(spec: SlotSpec) -> SlotResult:
+    """Roll out the expert until one rollout succeeds (or, with keep_failed, once)."""
+    key = (spec.task, spec.image_size, spec.fast_rendering)
+    if key not in _envs:
+        _envs[key] = make_env(spec.task, spec.image_size, spec.fast_rendering)
+    expert = spec.expert()
+    for attempt in range(spec.max_attempts):
+        seed = rollout_seed(spec.seed, spec.task_index, spec.slot, attempt)
+        episode = run_expert(_envs[key], expert, seed, spec.max_steps)
+        if episode.success or spec.keep_failed:
+            return SlotResult(spec, attempts=attempt + 1, successes=int(episode.success), episode=episode)
+    return SlotResult(spec, attempts=spec.max_attempts, successes=0, episode=None)

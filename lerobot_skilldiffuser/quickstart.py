@@ -1,0 +1,149 @@
+"""The whole pipeline on a small built-in default, offline, on a CPU: collect, train, evaluate, report.
+
+    skilldiffuser-quickstart                          # about 10 minutes on a 2-core CPU
+    skilldiffuser-quickstart --output_dir=outputs/qs --train_steps=2000 --overwrite=true
+
+It runs the real console scripts, one after the other, and prints each command:
+1. `skilldiffuser-convert mt10`: scripted-expert demos of a few MT10 tasks;
+2. `lerobot-train --policy.type=skilldiffuser`: a small SkillDiffuser for a few hundred steps;
+3. `lerobot-eval --env.type=mt10`: rollouts with the paper's instructions, planning with DDIM;
+4. `skilldiffuser-eval-summary`: the per-task success table and bar chart.
+The text encoder is the offline-packaged all-MiniLM-L6-v2. A model this small trained this briefly
+is a smoke run of the pipeline, not a result: see configs/ for the paper's setups.
+"""
+
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+
+OFFLINE_TEXT_ENCODER = "sentence-transformers/all-MiniLM-L6-v2"
+LOG_TAIL_LINES = 40
+
+
+@dataclass
+class QuickstartConfig:
+    # Where the dataset, the training run and the evaluation go.
+    output_dir: Path = Path("outputs/quickstart")
+    # Replace an earlier quickstart at --output_dir.
+    overwrite: bool = False
+    # MT10 tasks to collect, train on and evaluate (comma list).
+    tasks: str = "reach-v3,drawer-open-v3,button-press-topdown-v3"
+    # Scripted-expert episodes collected per task.
+    episodes_per_task: int = 10
+    # Frame size of the collected data and of the evaluation env.
+    image_size: int = 32
+    # Steps after which an expert rollout, and an evaluation episode, is cut.
+    episode_steps: int = 150
+    # Parallel collection workers.
+    workers: int = 2
+    # Training steps and batch size.
+    train_steps: int = 300
+    batch_size: int = 16
+    # Evaluation episodes per task.
+    eval_episodes: int = 2
+    # DDIM denoising steps when planning at evaluation.
+    eval_denoising_steps: int = 10
+    # Frozen text encoder (hub id or directory); the default loads offline from its pip package.
+    text_encoder: str = OFFLINE_TEXT_ENCODER
+
+
+# A small SkillDiffuser that trains in minutes on a CPU; every other value is the paper's.
+SMALL_POLICY = {
+    "image_encoder_channels": "[16,16,32,32,64,64,128,128]",
+    "image_encoder_mlp_dims": "[256,256]",
+    "unet_dim": "32",
+    "skill_predictor_lr": "1e-4",
+    "scheduler_warmup_steps": "50",
+    "planner_ema_start_step": "100",
+}
+
+
+def commands(cfg: QuickstartConfig) -> list[tuple[str, list[str]]]:
+    """The four stages, as (name, argv) of the console scripts they run."""
+    bin_dir = Path(sys.executable).parent
+    dataset, train, evaluation = cfg.output_dir / "dataset", cfg.output_dir / "train", cfg.output_dir / "eval"
+    checkpoint = train / "checkpoints" / "last" / "pretrained_model"
+    return [
+        (
+            "collect",
+            [
+                str(bin_dir / "skilldiffuser-convert"), "mt10",
+                "--repo_id=local/mt10_quickstart", f"--root={dataset}", f"--tasks={cfg.tasks}",
+                f"--episodes_per_task={cfg.episodes_per_task}", f"--image_size={cfg.image_size}",
+                f"--max_episode_steps={cfg.episode_steps}", f"--workers={cfg.workers}",
+            ],
+        ),
+        (
+            "train",
+            [
+                str(bin_dir / "lerobot-train"), "--policy.type=skilldiffuser",
+                "--dataset.repo_id=local/mt10_quickstart", f"--dataset.root={dataset}",
+                f"--output_dir={train}", f"--steps={cfg.train_steps}", f"--save_freq={cfg.train_steps}",
+                f"--batch_size={cfg.batch_size}", "--num_workers=0", "--log_freq=50",
+                "--policy.push_to_hub=false", "--policy.device=cpu", "--wandb.enable=false",
+                f"--policy.text_encoder_name={cfg.text_encoder}",
+                *(f"--policy.{key}={value}" for key, value in SMALL_POLICY.items()),
+            ],
+        ),
+        (
+            "evaluate",
+            [
+                str(bin_dir / "lerobot-eval"), f"--policy.path={checkpoint}",
+                "--policy.noise_scheduler_type=DDIM", f"--policy.num_inference_steps={cfg.eval_denoising_steps}",
+                "--env.type=mt10", f"--env.task={cfg.tasks}", f"--env.image_size={cfg.image_size}",
+                f"--env.episode_length={cfg.episode_steps}", f"--eval.n_episodes={cfg.eval_episodes}",
+                "--eval.batch_size=1", f"--output_dir={evaluation}", "--policy.device=cpu",
+            ],
+        ),
+        (
+            "report",
+            [str(bin_dir / "skilldiffuser-eval-summary"), f"--eval_info={evaluation / 'eval_info.json'}"],
+        ),
+    ]
+
+
+def run_stage(name: str, argv: list[str], log_path: Path) -> None:
+    print(f"\n[{name}] {shlex.join(argv)}", flush=True)
+    start = time.perf_counter()
+    with open(log_path, "w") as log:
+        returncode = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT).returncode
+    if returncode != 0:
+        tail = log_path.read_text().splitlines()[-LOG_TAIL_LINES:]
+        print("\n".join(tail), file=sys.stderr)
+        sys.exit(f"skilldiffuser-quickstart: stage '{name}' failed (exit {returncode}); full log: {log_path}")
+    print(f"[{name}] done in {time.perf_counter() - start:.0f} s (log: {log_path})", flush=True)
+
+
+@draccus.wrap()
+def quickstart(cfg: QuickstartConfig) -> None:
+    if cfg.output_dir.exists():
+        if not cfg.overwrite:
+            sys.exit(f"skilldiffuser-quickstart: {cfg.output_dir} exists; pass --overwrite=true to replace it")
+        shutil.rmtree(cfg.output_dir)
+    logs = cfg.output_dir / "logs"
+    logs.mkdir(parents=True)
+    for name, argv in commands(cfg):
+        run_stage(name, argv, logs / f"{name}.log")
+    print((logs / "report.log").read_text(), end="")
+    evaluation = cfg.output_dir / "eval"
+    print("\nQuickstart finished:")
+    print(f"  dataset:     {cfg.output_dir / 'dataset'}")
+    print(f"  checkpoint:  {cfg.output_dir / 'train' / 'checkpoints' / 'last' / 'pretrained_model'}")
+    print(f"  eval info:   {evaluation / 'eval_info.json'}")
+    print(f"  table:       {evaluation / 'success_table.md'}")
+    print(f"  chart:       {evaluation / 'success_chart.png'}")
+    print(f"  videos:      {evaluation / 'videos'}")
+
+
+def main() -> None:
+    quickstart()
+
+
+if __name__ == "__main__":
+    main()

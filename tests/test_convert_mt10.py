@@ -1,0 +1,205 @@
+"""`skilldiffuser-convert mt10`: scripted-expert demos, observed like lerobot's Meta-World env."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.envs.metaworld import TASK_DESCRIPTIONS, TASK_POLICY_MAPPING, MetaworldEnv
+from metaworld.env_dict import MT10_V3
+from metaworld.sawyer_xyz_env import SawyerXYZEnv
+
+from dataset_conversion.cli import EXIT_USER_ERROR, main
+from dataset_conversion.configs import Mt10ConvertConfig
+from dataset_conversion.mt10 import TaskTally, card_description
+from dataset_conversion.mt10_rendering import make_env, observe, reset_env
+from dataset_conversion.mt10_rollout import rollout_seed, run_expert
+from dataset_conversion.mt10_tasks import FPS, MAX_EPISODE_STEPS, MT10_TASKS, PAPER_INSTRUCTIONS, instruction
+from dataset_conversion.output import REPORT_FILE
+
+REPO_ID = "test/mt10"
+TASKS = ("reach-v3", "drawer-close-v3")  # their experts succeed in under 100 steps
+EPISODES_PER_TASK = 2
+IMAGE_SIZE = 32
+SEED = 3
+MAX_STEPS = 200
+
+
+@pytest.fixture(scope="module")
+def mt10_root(tmp_path_factory) -> Path:
+    """2 tasks x 2 episodes, collected by 2 worker processes."""
+    root = tmp_path_factory.mktemp("mt10") / "out"
+    args = [
+        "mt10",
+        f"--repo_id={REPO_ID}",
+        f"--root={root}",
+        f"--tasks={','.join(TASKS)}",
+        f"--episodes_per_task={EPISODES_PER_TASK}",
+        f"--image_size={IMAGE_SIZE}",
+        f"--max_episode_steps={MAX_STEPS}",
+        f"--seed={SEED}",
+        "--instructions=lerobot",
+        "--workers=2",
+    ]
+    assert main(args) == 0
+    return root
+
+
+def episode_arrays(dataset: LeRobotDataset, episode: int) -> dict[str, np.ndarray]:
+    start = dataset.meta.episodes[episode]["dataset_from_index"]
+    stop = dataset.meta.episodes[episode]["dataset_to_index"]
+    items = [dataset[index] for index in range(start, stop)]
+    return {
+        "images": np.stack(
+            [(item["observation.image"] * 255).round().byte().permute(1, 2, 0).numpy() for item in items]
+        ),
+        "states": np.stack([item["observation.state"].numpy() for item in items]),
+        "actions": np.stack([item["action"].numpy() for item in items]),
+        "tasks": [item["task"] for item in items],
+    }
+
+
+def test_mt10_dataset_loads_back_with_the_right_shapes(mt10_root):
+    dataset = LeRobotDataset(REPO_ID, root=mt10_root)
+
+    assert dataset.fps == FPS == 80
+    assert dataset.meta.total_episodes == len(TASKS) * EPISODES_PER_TASK
+    assert dataset.meta.robot_type == "sawyer"
+    assert tuple(dataset.features["observation.image"]["shape"]) == (IMAGE_SIZE, IMAGE_SIZE, 3)
+    assert tuple(dataset.features["observation.state"]["shape"]) == (4,)
+    assert tuple(dataset.features["action"]["shape"]) == (4,)
+    item = dataset[0]
+    assert tuple(item["observation.image"].shape) == (3, IMAGE_SIZE, IMAGE_SIZE)
+    assert tuple(item["observation.state"].shape) == (4,)
+    assert tuple(item["action"].shape) == (4,)
+    actions = np.stack(dataset.hf_dataset["action"])
+    assert actions.shape == (dataset.meta.total_frames, 4) and np.abs(actions).max() <= 1
+    expected_tasks = [TASK_DESCRIPTIONS[task] for task in TASKS for _ in range(EPISODES_PER_TASK)]
+    assert [
+        episode_arrays(dataset, episode)["tasks"][0] for episode in range(len(expected_tasks))
+    ] == expected_tasks
+    assert {"observation.image", "observation.state", "action"} <= set(dataset.meta.stats)
+
+
+def test_mt10_episodes_succeed_and_replay_from_their_seeds(mt10_root):
+    dataset = LeRobotDataset(REPO_ID, root=mt10_root)
+    report = json.loads((mt10_root / REPORT_FILE).read_text())
+    assert [report["tasks"][task]["success_rate"] for task in TASKS] == [1.0, 1.0]
+    for task in TASKS:
+        env = make_env(task, IMAGE_SIZE)
+        for episode, entry in enumerate(report["episodes"]):
+            if entry["task"] != task:
+                continue
+            arrays = episode_arrays(dataset, episode)
+            raw_observation = reset_env(env, entry["seed"])
+            assert np.array_equal(observe(env, raw_observation).image, arrays["images"][0])
+            successes = []
+            for state, action in zip(arrays["states"], arrays["actions"], strict=True):
+                assert np.array_equal(state, raw_observation[:4].astype(np.float32))
+                raw_observation, _, _, _, info = env.step(action)
+                successes.append(bool(info["success"]))
+            assert successes[-1] and not any(successes[:-1])  # each episode ends on its first success
+        env.close()
+
+
+@pytest.mark.filterwarnings("ignore:Constant\\(s\\) may be too high")  # the expert's unclipped actions
+def test_mt10_episodes_do_not_depend_on_the_worker_count(mt10_root):
+    # Slot 1 of drawer-close-v3 rerun here, in this process, from the documented seed derivation,
+    # gives the episode that the pool of 2 workers wrote.
+    dataset = LeRobotDataset(REPO_ID, root=mt10_root)
+    task, slot = TASKS[1], 1
+    env = make_env(task, IMAGE_SIZE)
+    seed = rollout_seed(SEED, MT10_TASKS.index(task), slot, attempt=0)
+    rerun = run_expert(env, TASK_POLICY_MAPPING[task](), seed, MAX_STEPS)
+    env.close()
+
+    written = episode_arrays(dataset, EPISODES_PER_TASK + slot)
+    assert rerun.success
+    assert np.array_equal(rerun.images, written["images"])
+    assert np.array_equal(rerun.states, written["states"])
+    assert np.array_equal(rerun.actions, written["actions"])
+
+
+def test_observations_match_lerobot_metaworld_env():
+    # lerobot-eval's env renders 480x480 with the scene's shadows and multisampling.
+    task, seed = "drawer-open-v3", 7
+    theirs = MetaworldEnv(task, obs_type="pixels_agent_pos")
+    ours = make_env(task, image_size=480, fast_rendering=False)
+    action = np.array([0.3, -0.2, 0.1, 1.0], dtype=np.float32)
+
+    their_reset, _ = theirs.reset(seed=seed)
+    our_reset = observe(ours, reset_env(ours, seed))
+    their_step, *_ = theirs.step(action)
+    our_step = observe(ours, ours.step(action)[0])
+    theirs.close()
+    ours.close()
+
+    for their, our in ((their_reset, our_reset), (their_step, our_step)):
+        assert np.array_equal(their["pixels"], our.image)
+        assert np.array_equal(their["agent_pos"].astype(np.float32), our.agent_pos)
+
+
+def test_fast_rendering_turns_off_shadows_and_multisampling():
+    fast, full = make_env("reach-v3", IMAGE_SIZE), make_env("reach-v3", IMAGE_SIZE, fast_rendering=False)
+    assert (fast.model.vis.quality.shadowsize, fast.model.vis.quality.offsamples) == (0, 0)
+    assert (full.model.vis.quality.shadowsize, full.model.vis.quality.offsamples) == (4096, 4)
+    fast_image = observe(fast, reset_env(fast, SEED)).image
+    full_image = observe(full, reset_env(full, SEED)).image
+    fast.close()
+    full.close()
+    assert fast_image.shape == full_image.shape == (IMAGE_SIZE, IMAGE_SIZE, 3)
+    assert not np.array_equal(fast_image, full_image)
+
+
+def test_instructions_cover_the_ten_mt10_tasks():
+    assert MT10_TASKS == tuple(MT10_V3) and set(MT10_TASKS) == set(PAPER_INSTRUCTIONS)
+    assert FPS == SawyerXYZEnv.metadata["render_fps"] and MAX_EPISODE_STEPS == SawyerXYZEnv.max_path_length
+    assert len(MT10_TASKS) == 10
+    assert instruction("push-v3", "paper") == "push the puck to the goal point"
+    assert instruction("push-v3", "lerobot") == TASK_DESCRIPTIONS["push-v3"] == "Push the puck to a goal"
+
+
+def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
+    cfg = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3,push-v3", image_size=64)
+    tallies = {"reach-v3": TaskTally(10, 10, 10, 0), "push-v3": TaskTally(12, 9, 9, 1)}
+
+    card = card_description(cfg, tallies)
+
+    assert "rendered at 64x64 with shadows and multisampling off" in card
+    assert "successful rollouts only" in card and "up to 5 rollouts per episode" in card
+    assert "| push-v3 | push the puck to the goal point | 75.0% (9/12) | 9 |" in card
+    assert "`--instructions=paper` (SkillDiffuser's Table 8)" in card
+
+
+@pytest.mark.parametrize(
+    ("option", "fragment"),
+    [
+        ("--tasks=reach-v3,fly-v3", "--tasks=reach-v3,fly-v3: unknown MT10 task(s) ['fly-v3']"),
+        ("--max_episode_steps=501", "--max_episode_steps=501: metaworld allows at most 500"),
+        ("--image_size=0", "--image_size=0: expected a positive integer"),
+    ],
+)
+def test_mt10_bad_options_fail_with_one_line(tmp_path, capsys, option, fragment):
+    assert main(["mt10", f"--repo_id={REPO_ID}", f"--root={tmp_path / 'out'}", option]) == EXIT_USER_ERROR
+
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith(f"skilldiffuser-convert: error: {fragment}")
+    assert not (tmp_path / "out").exists()
+
+
+def test_mt10_unknown_instruction_mode_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["mt10", f"--repo_id={REPO_ID}", f"--root={tmp_path / 'out'}", "--instructions=poetry"])
+    assert exit_info.value.code == EXIT_USER_ERROR
+    assert "invalid choice: 'poetry' (choose from 'paper', 'lerobot')" in capsys.readouterr().err
+
+
+def test_mt10_help_lists_its_options(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["mt10", "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    for option in ("--tasks", "--episodes_per_task", "--image_size", "--instructions", "--seed", "--workers"):
+        assert option in out

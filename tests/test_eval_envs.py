@@ -1,0 +1,97 @@
+"""Evaluation envs: lerobot's own Meta-World env and our `mt10` env, through lerobot's rollout loop."""
+
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.envs.factory import make_env, make_env_pre_post_processors
+from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+from lerobot.scripts.lerobot_eval import rollout
+
+from dataset_conversion.mt10_rendering import make_env as make_metaworld_env
+from dataset_conversion.mt10_rendering import observe, reset_env
+from dataset_conversion.mt10_tasks import MT10_TASKS, PAPER_INSTRUCTIONS
+from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
+from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
+from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
+from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
+from tiny_setup import TINY_POLICY_OVERRIDES
+
+ROLLOUT_STEPS = 3
+TASK = "reach-v3"
+
+
+def metaworld_policy(text_encoder, image_size: int) -> tuple:
+    """A tiny untrained SkillDiffuser with Meta-World's features, and its processors."""
+    torch.manual_seed(0)
+    config = SkillDiffuserConfig(
+        device="cpu",
+        text_encoder_name=str(text_encoder),
+        input_features={
+            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+        **TINY_POLICY_OVERRIDES,
+    )
+    stats = {
+        "observation.state": {"min": torch.full((4,), -1.0), "max": torch.full((4,), 1.0)},
+        "action": {"min": torch.full((4,), -1.0), "max": torch.full((4,), 1.0)},
+    }
+    preprocessor, postprocessor = make_skilldiffuser_pre_post_processors(config, dataset_stats=stats)
+    return SkillDiffuserPolicy(config).eval(), preprocessor, postprocessor
+
+
+def short_rollout(env_cfg: EnvConfig, policy, preprocessor, postprocessor) -> dict:
+    vec_env = make_env(env_cfg, n_envs=1)[TASK][0]
+    vec_env.set_attr("_max_episode_steps", ROLLOUT_STEPS)
+    env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg, policy.config)
+    try:
+        return rollout(vec_env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor, seeds=[0])
+    finally:
+        vec_env.close()
+
+
+def test_lerobot_metaworld_env_runs_on_480px_frames_and_feeds_its_description(text_encoder):
+    policy, preprocessor, postprocessor = metaworld_policy(text_encoder, image_size=480)
+    env_cfg = EnvConfig.get_choice_class("metaworld")(task=TASK)
+    episode = short_rollout(env_cfg, policy, preprocessor, postprocessor)
+    assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)
+    assert set(policy.model.text_encoder._cache) == {TASK_DESCRIPTIONS[TASK]}
+
+
+def test_mt10_env_feeds_the_paper_instruction(text_encoder):
+    policy, preprocessor, postprocessor = metaworld_policy(text_encoder, image_size=32)
+    env_cfg = EnvConfig.get_choice_class("mt10")(task=TASK, image_size=32)
+    episode = short_rollout(env_cfg, policy, preprocessor, postprocessor)
+    assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)
+    assert set(policy.model.text_encoder._cache) == {PAPER_INSTRUCTIONS[TASK]}
+
+
+def test_mt10_env_frames_match_the_converter():
+    image_size, seed = 32, 3
+    env = MT10EnvConfig(task=TASK, image_size=image_size).create_envs(n_envs=1)[TASK][0]
+    observation, _ = env.reset(seed=seed)
+    env.close()
+    reference_env = make_metaworld_env(TASK, image_size)
+    reference = observe(reference_env, reset_env(reference_env, seed))
+    reference_env.close()
+    assert observation["pixels"].shape == (1, image_size, image_size, 3)
+    np.testing.assert_array_equal(observation["pixels"][0], reference.image)
+    np.testing.assert_allclose(observation["agent_pos"][0], reference.agent_pos, rtol=1e-6)
+
+
+def test_mt10_env_config_groups_and_options():
+    config = MT10EnvConfig()
+    assert config.tasks() == list(MT10_TASKS) and len(MT10_TASKS) == 10
+    assert config.features["pixels"].shape == (128, 128, 3)
+    lerobot_wording = MT10EnvConfig(task=TASK, instructions="lerobot", episode_length=7)
+    env = lerobot_wording.create_envs(n_envs=1)[TASK][0]
+    assert env.call("task_description") == (TASK_DESCRIPTIONS[TASK],)
+    assert env.call("_max_episode_steps") == (7,)
+    env.close()
+    with pytest.raises(ValueError, match="unknown MT10 task"):
+        MT10EnvConfig(task="reach-v3,assembly-v3")
+    with pytest.raises(ValueError, match="episode_length"):
+        MT10EnvConfig(episode_length=501)
