@@ -14,8 +14,8 @@ import argparse
 import time
 
 import torch
-
 from lerobot.configs.types import FeatureType, PolicyFeature
+
 from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from lerobot_skilldiffuser.planner import make_noise_scheduler

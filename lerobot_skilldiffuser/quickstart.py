@@ -53,9 +53,10 @@ class QuickstartConfig:
     text_encoder: str = OFFLINE_TEXT_ENCODER
 
 
-# A small SkillDiffuser that trains in minutes on a CPU; every other value is the paper's.
+# A small SkillDiffuser that trains in minutes on a CPU (6 convs suit 32x32 frames, the paper's 8
+# suit 64x64); every other value is the paper's.
 SMALL_POLICY = {
-    "image_encoder_channels": "[16,16,32,32,64,64,128,128]",
+    "image_encoder_channels": "[16,16,32,32,64,64]",
     "image_encoder_mlp_dims": "[256,256]",
     "unet_dim": "32",
     "skill_predictor_lr": "1e-4",
@@ -87,7 +88,7 @@ def commands(cfg: QuickstartConfig) -> list[tuple[str, list[str]]]:
                 f"--output_dir={train}", f"--steps={cfg.train_steps}", f"--save_freq={cfg.train_steps}",
                 f"--batch_size={cfg.batch_size}", "--num_workers=0", "--log_freq=50",
                 "--policy.push_to_hub=false", "--policy.device=cpu", "--wandb.enable=false",
-                f"--policy.text_encoder_name={cfg.text_encoder}",
+                f"--policy.text_encoder_name={cfg.text_encoder}", f"--policy.image_size={cfg.image_size}",
                 *(f"--policy.{key}={value}" for key, value in SMALL_POLICY.items()),
             ],
         ),
