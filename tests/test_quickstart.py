@@ -1,0 +1,60 @@
+"""End to end through the real console scripts: collect MT10 demos, lerobot-train, lerobot-eval, summary."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tiny_setup import run_command
+
+QUICKSTART = str(Path(sys.executable).parent / "skilldiffuser-quickstart")
+TASK = "reach-v3"
+
+
+def test_quickstart_collects_trains_evaluates_and_reports(tmp_path, text_encoder):
+    out = tmp_path / "quickstart"
+    result = run_command(
+        [
+            QUICKSTART,
+            f"--output_dir={out}",
+            f"--tasks={TASK}",
+            "--episodes_per_task=2",
+            "--image_size=32",
+            "--episode_steps=100",
+            "--workers=1",
+            "--train_steps=2",
+            "--batch_size=4",
+            "--eval_episodes=1",
+            "--eval_denoising_steps=2",
+            f"--text_encoder={text_encoder}",
+        ],
+        timeout=900,
+    )
+    for stage in ("collect", "train", "evaluate", "report"):
+        assert f"[{stage}] done" in result.stdout
+    assert (out / "dataset" / "meta" / "info.json").is_file()
+    checkpoint = out / "train" / "checkpoints" / "last" / "pretrained_model"
+    assert (checkpoint / "model.safetensors").is_file()
+
+    info = json.loads((out / "eval" / "eval_info.json").read_text())
+    assert [(t["task_group"], t["task_id"]) for t in info["per_task"]] == [(TASK, 0)]
+    assert len(info["per_task"][0]["metrics"]["successes"]) == 1
+    assert info["overall"]["n_episodes"] == 1
+    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    assert list(info["per_group"]) == [TASK]
+    videos = info["overall"]["video_paths"]
+    assert videos and Path(videos[0]).is_file()
+
+    table = (out / "eval" / "success_table.md").read_text()
+    assert table.startswith("| task | success (%) | episodes |") and f"| {TASK}/0 |" in table
+    assert (out / "eval" / "success_chart.png").read_bytes()[:4] == b"\x89PNG"
+    assert f"checkpoint:  {checkpoint}" in result.stdout
+
+
+def test_quickstart_refuses_to_overwrite_without_the_flag(tmp_path):
+    existing = tmp_path / "quickstart"
+    (existing / "keep").mkdir(parents=True)
+    completed = subprocess.run([QUICKSTART, f"--output_dir={existing}"], capture_output=True, text=True)
+    assert completed.returncode != 0
+    assert "pass --overwrite=true" in completed.stderr and "Traceback" not in completed.stderr
+    assert (existing / "keep").is_dir()
