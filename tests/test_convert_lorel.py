@@ -19,6 +19,7 @@ from dataset_conversion.cli import EXIT_INTERRUPTED, EXIT_USER_ERROR, main
 from dataset_conversion.lorel import FPS, SAWYER_ACTION_NAMES, SAWYER_STATE_NAMES, plan_episodes
 from dataset_conversion.lorel_hdf5 import to_uint8_image
 from dataset_conversion.output import REPORT_FILE
+from tiny_setup import LEROBOT_TRAIN, run_command, tiny_policy_cli_args
 
 REPO_ID = "test/lorel"
 HDF5, CSV = "data.hdf5", "labels.csv"
@@ -542,3 +543,31 @@ def test_help_lists_subcommands_and_options(capsys):
 def test_unknown_subcommand_fails_with_one_line(capsys):
     assert main(["lorel-collect"]) == EXIT_USER_ERROR
     _assert_one_line_error(capsys, "unknown subcommand 'lorel-collect'; expected one of: lorel, mt10")
+
+
+def test_converted_lorel_dataset_trains_under_lerobot_train(tmp_path, text_encoder):
+    files = write_lorel_files(tmp_path, {"Text Description": list(LABELS)})
+    root = tmp_path / "lorel"
+    assert main(lorel_args(files, root)) == 0
+    output_dir = tmp_path / "train"
+    run_command(
+        [
+            LEROBOT_TRAIN,
+            "--policy.type=skilldiffuser",
+            "--policy.push_to_hub=false",
+            "--policy.device=cpu",
+            f"--dataset.repo_id={REPO_ID}",
+            f"--dataset.root={root}",
+            f"--output_dir={output_dir}",
+            "--steps=2",
+            "--save_freq=2",
+            "--batch_size=2",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            *tiny_policy_cli_args(text_encoder),
+        ]
+    )
+    config = json.loads((output_dir / "checkpoints" / "000002" / "pretrained_model" / "config.json").read_text())
+    assert config["input_features"]["observation.image"]["shape"] == [3, HEIGHT, WIDTH]
+    assert config["input_features"]["observation.state"]["shape"] == [15]
+    assert config["output_features"]["action"]["shape"] == [5]

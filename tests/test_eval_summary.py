@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from lerobot_skilldiffuser.eval_summary import load_success_rows, markdown_table
+from lerobot_skilldiffuser.eval_summary import load_success_rows, main, markdown_table
 from lerobot_skilldiffuser.hub import build_model_card
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from tiny_setup import tiny_config
@@ -58,14 +58,15 @@ def test_cli_writes_table_and_chart(eval_info_path, tmp_path):
 
 
 @pytest.mark.parametrize("content", [None, "not json", '{"per_task": []}'])
-def test_cli_rejects_bad_input_in_one_line(tmp_path, content):
+def test_bad_input_is_a_one_line_error(tmp_path, content):
     path = tmp_path / "eval_info.json"
     if content is not None:
         path.write_text(content)
-    result = subprocess.run([*SUMMARY, f"--eval_info={path}"], capture_output=True, text=True)
-    assert result.returncode != 0
-    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
-    assert str(path) in result.stderr
+    with pytest.raises(SystemExit) as exit_info:
+        main([f"--eval_info={path}"])
+    message = str(exit_info.value.code)  # sys.exit(message) prints it to stderr and exits with 1
+    assert len(message.splitlines()) == 1 and str(path) in message
+    assert not (tmp_path / "success_table.md").exists()
 
 
 def test_model_card_reports_eval_results_when_known(eval_info_path, text_encoder):

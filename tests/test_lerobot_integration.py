@@ -78,3 +78,18 @@ def test_fine_tuning_from_policy_path(trained):
         ]
     )
     assert (output_dir / "checkpoints" / "000001" / "pretrained_model" / "model.safetensors").is_file()
+
+
+def test_eval_time_overrides_reach_the_loaded_policy(trained):
+    """`lerobot-eval --policy.path=DIR --policy.guidance_weight=1.8 ...` parses overrides like this."""
+    from diffusers import DDIMScheduler
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
+
+    overrides = ["--guidance_weight=1.8", "--noise_scheduler_type=DDIM", "--num_inference_steps=5"]
+    config = PreTrainedConfig.from_pretrained(trained["checkpoint"], cli_overrides=overrides)
+    policy = SkillDiffuserPolicy.from_pretrained(trained["checkpoint"], config=config)
+    assert policy.model.config.guidance_weight == 1.8
+    assert isinstance(policy.model.noise_scheduler, DDIMScheduler)
+    assert policy.model.config.num_inference_steps == 5

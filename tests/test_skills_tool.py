@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
-from PIL import Image
-
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs.configs import EnvConfig
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.policies.utils import populate_queues
+from PIL import Image
+
 from lerobot_skilldiffuser.interpretability import cli
 from lerobot_skilldiffuser.interpretability.dataset_skills import (
     open_planning_dataset,

@@ -10,11 +10,10 @@ way.
 from dataclasses import dataclass
 
 import torch
-from torch.utils.data import DataLoader, Subset
-
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import OBS_PREFIX, OBS_STATE
+from torch.utils.data import DataLoader, Subset
 
 from ..modeling_skilldiffuser import TASK, SkillDiffuserPolicy
 from .errors import SkillsToolError

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 import torch
-
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env, make_env_pre_post_processors
 from lerobot.envs.utils import close_envs, preprocess_observation
