@@ -63,7 +63,8 @@ def bar_chart(rows: list[SuccessRow], path: Path, title: str) -> None:
     height_per_row_in = 0.35
     fig, ax = plt.subplots(figsize=(8, 1.5 + height_per_row_in * len(rows)))
     colors = ["C1" if row.aggregate else "C0" for row in rows]
-    ax.barh([row.task for row in rows], [row.pc_success for row in rows], color=colors)
+    bars = ax.barh([row.task for row in rows], [row.pc_success for row in rows], color=colors)
+    ax.bar_label(bars, fmt="%.1f")
     ax.invert_yaxis()
     ax.set_xlim(0, 100)
     ax.set_xlabel("success (%)")

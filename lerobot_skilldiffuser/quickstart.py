@@ -12,6 +12,7 @@ The text encoder is the offline-packaged all-MiniLM-L6-v2. A model this small tr
 is a smoke run of the pipeline, not a result: see configs/ for the paper's setups.
 """
 
+import os
 import shlex
 import shutil
 import subprocess
@@ -51,6 +52,10 @@ class QuickstartConfig:
     eval_denoising_steps: int = 10
     # Frozen text encoder (hub id or directory); the default loads offline from its pip package.
     text_encoder: str = OFFLINE_TEXT_ENCODER
+    # Torch threads per process (OMP_NUM_THREADS). One thread per core, torch's default,
+    # oversubscribes a small or busy CPU: on 2 busy cores a training step took 9 s with it and 0.5 s
+    # with one thread.
+    threads: int = 1
 
 
 # A small SkillDiffuser that trains in minutes on a CPU (6 convs suit 32x32 frames, the paper's 8
@@ -86,7 +91,7 @@ def commands(cfg: QuickstartConfig) -> list[tuple[str, list[str]]]:
                 str(bin_dir / "lerobot-train"), "--policy.type=skilldiffuser",
                 "--dataset.repo_id=local/mt10_quickstart", f"--dataset.root={dataset}",
                 f"--output_dir={train}", f"--steps={cfg.train_steps}", f"--save_freq={cfg.train_steps}",
-                f"--batch_size={cfg.batch_size}", "--num_workers=0", "--log_freq=50",
+                f"--batch_size={cfg.batch_size}", "--num_workers=1", "--log_freq=50",
                 "--policy.push_to_hub=false", "--policy.device=cpu", "--wandb.enable=false",
                 f"--policy.text_encoder_name={cfg.text_encoder}", f"--policy.image_size={cfg.image_size}",
                 *(f"--policy.{key}={value}" for key, value in SMALL_POLICY.items()),
@@ -109,11 +114,12 @@ def commands(cfg: QuickstartConfig) -> list[tuple[str, list[str]]]:
     ]
 
 
-def run_stage(name: str, argv: list[str], log_path: Path) -> None:
-    print(f"\n[{name}] {shlex.join(argv)}", flush=True)
+def run_stage(name: str, argv: list[str], log_path: Path, threads: int) -> None:
+    print(f"\n[{name}] OMP_NUM_THREADS={threads} {shlex.join(argv)}", flush=True)
     start = time.perf_counter()
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     with open(log_path, "w") as log:
-        returncode = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT).returncode
+        returncode = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT, env=env).returncode
     if returncode != 0:
         tail = log_path.read_text().splitlines()[-LOG_TAIL_LINES:]
         print("\n".join(tail), file=sys.stderr)
@@ -130,7 +136,7 @@ def quickstart(cfg: QuickstartConfig) -> None:
     logs = cfg.output_dir / "logs"
     logs.mkdir(parents=True)
     for name, argv in commands(cfg):
-        run_stage(name, argv, logs / f"{name}.log")
+        run_stage(name, argv, logs / f"{name}.log", cfg.threads)
     print((logs / "report.log").read_text(), end="")
     evaluation = cfg.output_dir / "eval"
     print("\nQuickstart finished:")
