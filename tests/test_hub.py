@@ -2,17 +2,21 @@
 by repo id from a Hugging Face cache with HF_HUB_OFFLINE=1."""
 
 import json
-import shutil
 import sys
 import textwrap
 from pathlib import Path
 
 import pytest
 
-from tiny_setup import ACTION_DIM, LEROBOT_TRAIN, lerobot_train_args, run_command, tiny_policy_cli_args
-
-REPO_ID = "someone/skilldiffuser-tiny"
-REVISION = "0123456789abcdef0123456789abcdef01234567"
+from tiny_setup import (
+    ACTION_DIM,
+    LEROBOT_TRAIN,
+    REPO_ID,
+    lerobot_train_args,
+    populate_hub_cache,
+    run_command,
+    tiny_policy_cli_args,
+)
 
 # Runs lerobot-train in-process with HfApi's two network calls replaced by recorders that copy
 # each uploaded folder to UPLOADS/<n>/.
@@ -99,14 +103,6 @@ def test_model_card_names_paper_dataset_command_codebook_and_tags(pushed):
     for tag in ("robotics", "lerobot", "skilldiffuser", "tiny"):
         assert f"- {tag}" in header
     assert "library_name: lerobot" in header and "datasets: local/tiny" in header
-
-
-def populate_hub_cache(hf_home: Path, repo_id: str, checkpoint: Path) -> None:
-    """Lay out `checkpoint` the way huggingface_hub caches a downloaded model repo."""
-    repo_dir = hf_home / "hub" / f"models--{repo_id.replace('/', '--')}"
-    shutil.copytree(checkpoint, repo_dir / "snapshots" / REVISION)
-    (repo_dir / "refs").mkdir(parents=True)
-    (repo_dir / "refs" / "main").write_text(REVISION)
 
 
 def test_load_by_repo_id_from_the_hub_cache_offline(trained, tmp_path):

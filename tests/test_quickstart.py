@@ -1,13 +1,15 @@
-"""End to end through the real console scripts: collect MT10 demos, lerobot-train, lerobot-eval, summary."""
+"""End to end through the real console scripts: collect MT10 demos, lerobot-train, lerobot-eval, summary;
+then lerobot-eval of the same checkpoint by repo id from an offline Hub cache."""
 
 import json
 import subprocess
 import sys
 from pathlib import Path
 
-from tiny_setup import run_command
+from tiny_setup import REPO_ID, populate_hub_cache, run_command
 
 QUICKSTART = str(Path(sys.executable).parent / "skilldiffuser-quickstart")
+LEROBOT_EVAL = str(Path(sys.executable).parent / "lerobot-eval")
 TASK = "reach-v3"
 
 
@@ -49,6 +51,20 @@ def test_quickstart_collects_trains_evaluates_and_reports(tmp_path, text_encoder
     assert table.startswith("| task | success (%) | episodes |") and f"| {TASK}/0 |" in table
     assert (out / "eval" / "success_chart.png").read_bytes()[:4] == b"\x89PNG"
     assert f"checkpoint:  {checkpoint}" in result.stdout
+
+    # The same checkpoint "from the Hub": lerobot-eval by repo id, offline, from a populated cache.
+    populate_hub_cache(tmp_path / "hf", REPO_ID, checkpoint)
+    eval_dir = tmp_path / "eval_by_repo_id"
+    run_command(
+        [
+            LEROBOT_EVAL, f"--policy.path={REPO_ID}", "--policy.num_inference_steps=2",
+            "--policy.noise_scheduler_type=DDIM", "--env.type=mt10", f"--env.task={TASK}",
+            "--env.image_size=32", "--env.episode_length=10", "--eval.n_episodes=1", "--eval.batch_size=1",
+            f"--output_dir={eval_dir}", "--policy.device=cpu",
+        ],
+        env={"HF_HOME": str(tmp_path / "hf")},
+    )
+    assert json.loads((eval_dir / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
 
 
 def test_quickstart_refuses_to_overwrite_without_the_flag(tmp_path):

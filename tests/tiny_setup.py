@@ -21,6 +21,8 @@ STATE_DIM = 4
 ACTION_DIM = 3
 TASKS = ("open drawer", "turn faucet left")
 TRAIN_STEPS = 3
+REPO_ID = "someone/skilldiffuser-tiny"  # a Hub repo id that tests load offline from a local cache
+HUB_REVISION = "0123456789abcdef0123456789abcdef01234567"
 LEROBOT_TRAIN = shutil.which("lerobot-train", path=os.path.dirname(sys.executable))
 
 # Overrides that make every module tiny while keeping its structure.
@@ -147,3 +149,11 @@ def train_tiny_checkpoint(root: Path, text_encoder: Path) -> dict[str, Path]:
     )
     checkpoint = output_dir / "checkpoints" / f"{TRAIN_STEPS:06d}" / "pretrained_model"
     return {"dataset": dataset, "checkpoint": checkpoint, "output_dir": output_dir}
+
+
+def populate_hub_cache(hf_home: Path, repo_id: str, checkpoint: Path) -> None:
+    """Lay out `checkpoint` the way huggingface_hub caches a downloaded model repo."""
+    repo_dir = hf_home / "hub" / f"models--{repo_id.replace('/', '--')}"
+    shutil.copytree(checkpoint, repo_dir / "snapshots" / HUB_REVISION)
+    (repo_dir / "refs").mkdir(parents=True)
+    (repo_dir / "refs" / "main").write_text(HUB_REVISION)
