@@ -6,6 +6,7 @@ Examples:
 skilldiffuser-convert lorel --hdf5=may_08_sawyer_50k/data.hdf5 --labels=may_08_sawyer_50k/labels.csv \
     --repo_id=me/lorel_sawyer --root=datasets/lorel_sawyer
 skilldiffuser-convert mt10 --repo_id=me/mt10 --root=datasets/mt10 --workers=8 --push_to_hub
+skilldiffuser-convert lorel-collect --episodes=1000 --out=datasets/lorel_generated --workers=2
 skilldiffuser-convert lorel --help
 ```
 
@@ -22,7 +23,7 @@ from dataclasses import dataclass, fields
 import draccus
 from draccus.utils import DecodingError, ParsingError
 
-from dataset_conversion.configs import LorelConvertConfig, Mt10ConvertConfig
+from dataset_conversion.configs import LorelCollectConfig, LorelConvertConfig, Mt10ConvertConfig
 from dataset_conversion.errors import ConversionInputError
 
 PROG = "skilldiffuser-convert"
@@ -44,6 +45,12 @@ def _run_mt10(cfg: Mt10ConvertConfig) -> None:
     convert_mt10(cfg)
 
 
+def _run_lorel_collect(cfg: LorelCollectConfig) -> None:
+    from lerobot_skilldiffuser.envs.lorel.collect import collect_lorel
+
+    collect_lorel(cfg)
+
+
 @dataclass(frozen=True)
 class Subcommand:
     config_class: type
@@ -56,6 +63,11 @@ SUBCOMMANDS = {
         LorelConvertConfig, _run_lorel, "Convert the LOReL dataset (data.hdf5 + labels.csv)."
     ),
     "mt10": Subcommand(Mt10ConvertConfig, _run_mt10, "Collect Meta-World MT10 demos from scripted experts."),
+    "lorel-collect": Subcommand(
+        LorelCollectConfig,
+        _run_lorel_collect,
+        "Generate LOReL-format data (data.hdf5 + labels.csv) in the rebuilt LOReL env.",
+    ),
 }
 
 
@@ -66,7 +78,7 @@ def _usage() -> str:
         "Convert robot demonstrations into LeRobotDataset v3.",
         "",
         "subcommands:",
-        *(f"  {name:<8}{sub.summary}" for name, sub in SUBCOMMANDS.items()),
+        *(f"  {name:<14}{sub.summary}" for name, sub in SUBCOMMANDS.items()),
         "",
         f"Run `{PROG} SUBCOMMAND --help` for the options of a subcommand.",
     ]

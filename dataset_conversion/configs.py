@@ -119,3 +119,31 @@ class Mt10ConvertConfig:
             raise ValueError(f"--seed={self.seed}: expected 0 or more")
         if self.image_writer_threads < 0:
             raise ValueError(f"--image_writer_threads={self.image_writer_threads}: expected 0 or more")
+
+
+@dataclass
+class LorelCollectConfig:
+    """Roll out random actions in the rebuilt LOReL Sawyer env and write LOReL-format files."""
+
+    # Number of episodes (of 20 steps) to collect.
+    episodes: int
+    # Output directory for data.hdf5, labels.csv and label_stats.json. It must not exist, unless --overwrite.
+    out: Path
+    # Base seed: episode i is reset with a seed drawn from (seed, i).
+    seed: int = 0
+    # Worker processes rolling out episodes in parallel (1: in this process).
+    workers: int = 1
+    # Render without the shadow map and multisampling (faster, less faithful frames).
+    fast_rendering: bool = False
+    # gzip level of the HDF5 datasets (0: uncompressed).
+    compression: int = 4
+    # Replace an existing --out directory.
+    overwrite: bool = False
+
+    def __post_init__(self):
+        if self.episodes < 1:
+            raise ValueError(f"--episodes={self.episodes}: expected a positive integer")
+        if self.workers < 1:
+            raise ValueError(f"--workers={self.workers}: expected a positive integer")
+        if not 0 <= self.compression <= 9:
+            raise ValueError(f"--compression={self.compression}: expected 0 to 9")

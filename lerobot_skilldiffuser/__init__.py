@@ -1,16 +1,17 @@
 """SkillDiffuser (Liang et al., CVPR 2024) as a LeRobot policy plugin.
 
 Importing this package registers the `skilldiffuser` policy type, its processor steps and the
-`mt10` evaluation env with lerobot; `lerobot-train --policy.type=skilldiffuser` finds it through the
+`lorel` and `mt10` evaluation envs with lerobot; `lerobot-train --policy.type=skilldiffuser` finds it through the
 `lerobot_policy_skilldiffuser` distribution.
 """
 
 from .configuration_skilldiffuser import SkillDiffuserConfig
-from .envs import MT10EnvConfig
+from .envs import LorelEnvConfig, MT10EnvConfig
 from .processor_skilldiffuser import InstructionCheckProcessorStep, make_skilldiffuser_pre_post_processors
 
 __all__ = [
     "InstructionCheckProcessorStep",
+    "LorelEnvConfig",
     "MT10EnvConfig",
     "SkillDiffuserConfig",
     "make_skilldiffuser_pre_post_processors",

@@ -541,8 +541,8 @@ def test_help_lists_subcommands_and_options(capsys):
 
 
 def test_unknown_subcommand_fails_with_one_line(capsys):
-    assert main(["lorel-collect"]) == EXIT_USER_ERROR
-    _assert_one_line_error(capsys, "unknown subcommand 'lorel-collect'; expected one of: lorel, mt10")
+    assert main(["lorel-convert"]) == EXIT_USER_ERROR
+    _assert_one_line_error(capsys, "unknown subcommand 'lorel-convert'; expected one of: lorel, mt10, lorel-collect")
 
 
 def test_converted_lorel_dataset_trains_under_lerobot_train(tmp_path, text_encoder):

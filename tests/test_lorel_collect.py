@@ -7,11 +7,11 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from dataset_conversion.cli import main as convert_main
+from dataset_conversion.configs import LorelCollectConfig
 from dataset_conversion.errors import ConversionInputError
 from dataset_conversion.lorel import SAWYER_STATE_NAMES
 from lerobot_skilldiffuser.envs.lorel.collect import (
     NOTHING,
-    LorelCollectConfig,
     collect_lorel,
     label_clauses,
     label_episode,
@@ -101,3 +101,15 @@ def test_collected_files_convert_to_a_lerobot_dataset_with_lorel_labels(tmp_path
     np.testing.assert_allclose(item["observation.state"].numpy(), states[1, 0])
     np.testing.assert_allclose(item["action"].numpy(), actions[1, 0])
     assert item["task"] == labels["Text Description"][1].strip()
+
+
+def test_lorel_collect_subcommand_writes_lorel_files_and_refuses_an_existing_out(tmp_path, capsys):
+    out = tmp_path / "generated"
+    assert convert_main(["lorel-collect", "--episodes=2", f"--out={out}", "--fast_rendering=true"]) == 0
+    with h5py.File(out / "data.hdf5") as file:
+        assert file["sim/ims"].shape == (2, 20, 64, 64, 3) and file["sim/ims"].dtype == np.float32
+    assert len(pd.read_csv(out / "labels.csv")) == 2
+    capsys.readouterr()
+    assert convert_main(["lorel-collect", "--episodes=2", f"--out={out}"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and str(out) in error

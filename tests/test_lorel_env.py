@@ -349,7 +349,9 @@ def test_lerobot_eval_writes_per_instruction_and_per_suite_results(tmp_path, tex
     for part in (policy, preprocessor, postprocessor):
         part.save_pretrained(checkpoint)
     # The plugin import will register `lorel`; until then the command imports the config itself.
-    lerobot_eval = "import lerobot_skilldiffuser.envs.lorel.config; from lerobot.scripts.lerobot_eval import main; main()"
+    lerobot_eval = (
+        "import lerobot_skilldiffuser.envs.lorel.config; from lerobot.scripts.lerobot_eval import main; main()"
+    )
     out = tmp_path / "eval"
     run_command(
         [
