@@ -30,7 +30,16 @@ from tqdm import tqdm
 from dataset_conversion.configs import LorelCollectConfig
 from dataset_conversion.errors import ConversionInputError
 
-from .tasks import EPISODE_LENGTH, GOALS, MOVE_THRESHOLD, MUG_AXES, MUG_DIRECTIONS
+from .tasks import (
+    ACTION_DIM,
+    EPISODE_LENGTH,
+    GOALS,
+    IMAGE_SIZE,
+    MOVE_THRESHOLD,
+    MUG_AXES,
+    MUG_DIRECTIONS,
+    STATE_DIM,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -182,7 +191,6 @@ def _episodes(jobs: list[tuple[int, int]], cfg: LorelCollectConfig) -> Iterator[
 
 
 def _create_datasets(file: h5py.File, episodes: int, compression: int) -> dict[str, h5py.Dataset]:
-    from .env import ACTION_DIM, IMAGE_SIZE, STATE_DIM
 
     shapes = {
         IMAGES_KEY: (IMAGE_SIZE, IMAGE_SIZE, 3),

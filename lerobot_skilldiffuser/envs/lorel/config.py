@@ -21,13 +21,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
-from .tasks import DEFAULT_SUITE, EvalTask, parse_suites
-
-# Duplicated from env.py (which imports MuJoCo): 80 steps/s, 64x64 frames, 15-d qpos, 5-d actions.
-FPS = 80
-IMAGE_SIZE = 64
-STATE_DIM = 15
-ACTION_DIM = 5
+from .tasks import ACTION_DIM, DEFAULT_SUITE, FPS, IMAGE_SIZE, STATE_DIM, EvalTask, parse_suites
 
 
 @EnvConfig.register_subclass("lorel")

@@ -26,15 +26,15 @@ from .tasks import (
     DRAWER,
     EPISODE_LENGTH,
     FAUCET,
+    FPS,
+    IMAGE_SIZE,
     RESETS,
+    STATE_DIM,
     WHITE_MUG_X,
     WHITE_MUG_Y,
     EvalTask,
 )
 
-IMAGE_SIZE = 64
-STATE_DIM = 15
-ACTION_DIM = 5
 # Facts, section 5: action bounds, scale, mocap box, hand orientation, frame skip.
 ACTION_LOW = np.array([-1.0, -1.0, -1.0, -math.pi, -1.0], dtype=np.float32)
 ACTION_HIGH = np.array([1.0, 1.0, 1.0, math.pi, 1.0], dtype=np.float32)
@@ -43,7 +43,6 @@ MOCAP_LOW = np.array([-0.3, 0.4, 0.0])
 MOCAP_HIGH = np.array([0.3, 0.8, 0.15])
 HAND_QUAT = np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0])
 FRAME_SKIP = 5
-FPS = 80  # 1 / (frame skip 5 x timestep 0.0025 s)
 # Facts, section 6: the collection reset.
 HAND_HOME = np.array([0.0, 0.5, 0.07])  # with probability HOME_PROBABILITY
 HOME_PROBABILITY = 0.5

@@ -16,6 +16,11 @@ DRAWER = 14
 MOVE_THRESHOLD = 0.02
 TURN_THRESHOLD = math.pi / 10
 EPISODE_LENGTH = 20
+# Observation and action sizes, and the control rate 1 / (frame skip 5 x timestep 0.0025 s).
+IMAGE_SIZE = 64
+STATE_DIM = 15
+ACTION_DIM = 5
+FPS = 80
 COMPOSITION_EPISODE_LENGTH = 40
 
 MUG_AXES = {"white": (WHITE_MUG_X, WHITE_MUG_Y), "black": (BLACK_MUG_X, BLACK_MUG_Y)}
