@@ -36,7 +36,7 @@ def _train_codebook_on_rank(rank: int, port: int, results: dict) -> None:
 
 def test_codebook_is_identical_on_every_rank():
     port = 29500 + os.getpid() % 1000
-    with mp.Manager() as manager:
+    with mp.get_context("spawn").Manager() as manager:
         results = manager.dict()
         mp.spawn(_train_codebook_on_rank, args=(port, results), nprocs=WORLD_SIZE, join=True)
         results = dict(results)
