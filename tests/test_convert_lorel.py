@@ -19,7 +19,7 @@ from dataset_conversion.cli import EXIT_INTERRUPTED, EXIT_USER_ERROR, main
 from dataset_conversion.lorel import FPS, SAWYER_ACTION_NAMES, SAWYER_STATE_NAMES, plan_episodes
 from dataset_conversion.lorel_hdf5 import to_uint8_image
 from dataset_conversion.output import REPORT_FILE
-from tiny_setup import LEROBOT_TRAIN, run_command, tiny_policy_cli_args
+from tiny_setup import LEROBOT_TRAIN, lerobot_train_args, run_command, tiny_policy_cli_args
 
 REPO_ID = "test/lorel"
 HDF5, CSV = "data.hdf5", "labels.csv"
@@ -556,14 +556,7 @@ def test_converted_lorel_dataset_trains_under_lerobot_train(tmp_path, text_encod
             "--policy.type=skilldiffuser",
             "--policy.push_to_hub=false",
             "--policy.device=cpu",
-            f"--dataset.repo_id={REPO_ID}",
-            f"--dataset.root={root}",
-            f"--output_dir={output_dir}",
-            "--steps=2",
-            "--save_freq=2",
-            "--batch_size=2",
-            "--num_workers=0",
-            "--wandb.enable=false",
+            *lerobot_train_args(root, output_dir, steps=2, repo_id=REPO_ID),
             *tiny_policy_cli_args(text_encoder),
         ]
     )

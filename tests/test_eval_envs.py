@@ -2,8 +2,6 @@
 
 import numpy as np
 import pytest
-import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env, make_env_pre_post_processors
 from lerobot.envs.metaworld import TASK_DESCRIPTIONS
@@ -12,35 +10,11 @@ from lerobot.scripts.lerobot_eval import rollout
 from dataset_conversion.mt10_rendering import make_env as make_metaworld_env
 from dataset_conversion.mt10_rendering import observe, reset_env
 from dataset_conversion.mt10_tasks import MT10_TASKS, PAPER_INSTRUCTIONS
-from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
 from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
-from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
-from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
-from tiny_setup import TINY_POLICY_OVERRIDES
+from tiny_setup import untrained_env_policy
 
 ROLLOUT_STEPS = 3
 TASK = "reach-v3"
-
-
-def metaworld_policy(text_encoder, image_size: int) -> tuple:
-    """A tiny untrained SkillDiffuser with Meta-World's features, and its processors."""
-    torch.manual_seed(0)
-    config = SkillDiffuserConfig(
-        device="cpu",
-        text_encoder_name=str(text_encoder),
-        input_features={
-            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)),
-            "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
-        },
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
-        **TINY_POLICY_OVERRIDES,
-    )
-    stats = {
-        "observation.state": {"min": torch.full((4,), -1.0), "max": torch.full((4,), 1.0)},
-        "action": {"min": torch.full((4,), -1.0), "max": torch.full((4,), 1.0)},
-    }
-    preprocessor, postprocessor = make_skilldiffuser_pre_post_processors(config, dataset_stats=stats)
-    return SkillDiffuserPolicy(config).eval(), preprocessor, postprocessor
 
 
 def short_rollout(env_cfg: EnvConfig, policy, preprocessor, postprocessor) -> dict:
@@ -54,7 +28,7 @@ def short_rollout(env_cfg: EnvConfig, policy, preprocessor, postprocessor) -> di
 
 
 def test_lerobot_metaworld_env_runs_on_480px_frames_and_feeds_its_description(text_encoder):
-    policy, preprocessor, postprocessor = metaworld_policy(text_encoder, image_size=480)
+    policy, preprocessor, postprocessor = untrained_env_policy(text_encoder, image_size=480, state_dim=4, action_dim=4)
     env_cfg = EnvConfig.get_choice_class("metaworld")(task=TASK)
     episode = short_rollout(env_cfg, policy, preprocessor, postprocessor)
     assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)
@@ -62,7 +36,7 @@ def test_lerobot_metaworld_env_runs_on_480px_frames_and_feeds_its_description(te
 
 
 def test_mt10_env_feeds_the_paper_instruction(text_encoder):
-    policy, preprocessor, postprocessor = metaworld_policy(text_encoder, image_size=32)
+    policy, preprocessor, postprocessor = untrained_env_policy(text_encoder, image_size=32, state_dim=4, action_dim=4)
     env_cfg = EnvConfig.get_choice_class("mt10")(task=TASK, image_size=32)
     episode = short_rollout(env_cfg, policy, preprocessor, postprocessor)
     assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)

@@ -7,15 +7,12 @@ import sys
 import mujoco
 import numpy as np
 import pytest
-import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env_pre_post_processors
 from lerobot.scripts.lerobot_eval import rollout
 
 from dataset_conversion.lorel import SAWYER_STATE_NAMES, lorel_features
 from dataset_conversion.lorel_hdf5 import LorelLayout
-from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
 from lerobot_skilldiffuser.envs.lorel.config import LorelEnvConfig
 from lerobot_skilldiffuser.envs.lorel.env import (
     ACTION_SCALE,
@@ -34,9 +31,7 @@ from lerobot_skilldiffuser.envs.lorel.tasks import (
     parse_suites,
     suite_tasks,
 )
-from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
-from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
-from tiny_setup import TINY_POLICY_OVERRIDES, run_command
+from tiny_setup import run_command, untrained_env_policy
 
 JOINTS = [*(f"right_j{i}" for i in range(7)), "r_close", "l_close", "mug_x", "mug_y", "mug2_x", "mug2_y"]
 JOINTS += ["knob_Joint_1", "goal_slidey"]
@@ -309,29 +304,8 @@ def test_create_envs_makes_one_lerobot_task_per_instruction():
                 vec_env.close()
 
 
-def tiny_lorel_policy(text_encoder) -> tuple:
-    """A tiny untrained SkillDiffuser with the converted LOReL features, and its processors."""
-    torch.manual_seed(0)
-    config = SkillDiffuserConfig(
-        device="cpu",
-        text_encoder_name=str(text_encoder),
-        input_features={
-            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
-            "observation.state": PolicyFeature(FeatureType.STATE, (15,)),
-        },
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (5,))},
-        **TINY_POLICY_OVERRIDES,
-    )
-    stats = {
-        "observation.state": {"min": torch.full((15,), -1.0), "max": torch.full((15,), 1.0)},
-        "action": {"min": torch.full((5,), -1.0), "max": torch.full((5,), 1.0)},
-    }
-    preprocessor, postprocessor = make_skilldiffuser_pre_post_processors(config, dataset_stats=stats)
-    return SkillDiffuserPolicy(config).eval(), preprocessor, postprocessor
-
-
 def test_lerobot_rollout_runs_a_tiny_skilldiffuser_on_lorel(text_encoder):
-    policy, preprocessor, postprocessor = tiny_lorel_policy(text_encoder)
+    policy, preprocessor, postprocessor = untrained_env_policy(text_encoder, 64, 15, 5)
     env_cfg = LorelEnvConfig(task="open drawer", episode_length=3, fast_rendering=True)
     vec_env = env_cfg.create_envs(n_envs=1)["seen"][0]
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg, policy.config)
@@ -344,7 +318,7 @@ def test_lerobot_rollout_runs_a_tiny_skilldiffuser_on_lorel(text_encoder):
 
 
 def test_lerobot_eval_writes_per_instruction_and_per_suite_results(tmp_path, text_encoder):
-    policy, preprocessor, postprocessor = tiny_lorel_policy(text_encoder)
+    policy, preprocessor, postprocessor = untrained_env_policy(text_encoder, 64, 15, 5)
     checkpoint = tmp_path / "checkpoint"
     for part in (policy, preprocessor, postprocessor):
         part.save_pretrained(checkpoint)

@@ -7,11 +7,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from transformers import AutoTokenizer, BertConfig, BertModel
 
 from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
+from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
+from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
 from lerobot_skilldiffuser.text_encoder import resolve_text_encoder_path
 
 PACKAGED_ENCODER = "sentence-transformers/all-MiniLM-L6-v2"
@@ -119,10 +122,12 @@ def run_command(args: list[str], env: dict | None = None, timeout: float = 300) 
     return result
 
 
-def lerobot_train_args(dataset: Path, output_dir: Path, steps: int = TRAIN_STEPS) -> list[str]:
-    """Flags of a short CPU lerobot-train run on the tiny dataset, without the policy choice."""
+def lerobot_train_args(
+    dataset: Path, output_dir: Path, steps: int = TRAIN_STEPS, repo_id: str = "local/tiny"
+) -> list[str]:
+    """Flags of a short CPU lerobot-train run on a small dataset, without the policy choice."""
     return [
-        "--dataset.repo_id=local/tiny",
+        f"--dataset.repo_id={repo_id}",
         f"--dataset.root={dataset}",
         f"--output_dir={output_dir}",
         f"--steps={steps}",
@@ -157,3 +162,27 @@ def populate_hub_cache(hf_home: Path, repo_id: str, checkpoint: Path) -> None:
     shutil.copytree(checkpoint, repo_dir / "snapshots" / HUB_REVISION)
     (repo_dir / "refs").mkdir(parents=True)
     (repo_dir / "refs" / "main").write_text(HUB_REVISION)
+
+
+def untrained_env_policy(text_encoder: Path, image_size: int, state_dim: int, action_dim: int) -> tuple:
+    """A tiny untrained SkillDiffuser for an env's features, with processors on [-1, 1] stats.
+
+    Returns (policy in eval mode, preprocessor, postprocessor).
+    """
+    torch.manual_seed(0)
+    config = SkillDiffuserConfig(
+        device="cpu",
+        text_encoder_name=str(text_encoder),
+        input_features={
+            IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (state_dim,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
+        **TINY_POLICY_OVERRIDES,
+    )
+    stats = {
+        "observation.state": {"min": torch.full((state_dim,), -1.0), "max": torch.full((state_dim,), 1.0)},
+        "action": {"min": torch.full((action_dim,), -1.0), "max": torch.full((action_dim,), 1.0)},
+    }
+    preprocessor, postprocessor = make_skilldiffuser_pre_post_processors(config, dataset_stats=stats)
+    return SkillDiffuserPolicy(config).eval(), preprocessor, postprocessor
