@@ -9,4 +9,4 @@ test: setup
 	.venv/bin/python -m pytest
 
 quickstart: setup
-	.venv/bin/skilldiffuser-quickstart --overwrite=true
+	MUJOCO_GL=$${MUJOCO_GL:-egl} .venv/bin/skilldiffuser-quickstart --overwrite=true

@@ -40,7 +40,7 @@ from dataset_conversion.output import (
 
 logger = logging.getLogger(__name__)
 
-# The LOReL env advances MuJoCo by 5 steps of 2.5 ms per action (lorel-env-facts.md, section 5).
+# The LOReL env advances MuJoCo by 5 steps of 2.5 ms per action.
 FRAME_SKIP = 5
 TIMESTEP_S = 0.0025
 FPS = round(1 / (FRAME_SKIP * TIMESTEP_S))  # 80

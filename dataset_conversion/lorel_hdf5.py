@@ -1,6 +1,6 @@
 """LOReL's data.hdf5: check its layout and values, and stream it in chunks of episodes.
 
-Layout (shared/docs/lorel-reference.md), N episodes of T steps:
+Layout of the LOReL release, N episodes of T steps:
     sim/ims      (N, T, H, W, 3 * views) float32 in [0, 1], the frame before action t (render / 255)
     sim/actions  (N, T, 5) float
     sim/state    (N, T, 15) float, MuJoCo qpos (Franka: (N, T, D), layout undocumented)

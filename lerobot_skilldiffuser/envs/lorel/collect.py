@@ -4,7 +4,7 @@
     skilldiffuser-convert lorel --hdf5=lorel_sim/data.hdf5 --labels=lorel_sim/labels.csv \
         --repo_id=me/lorel_sim --root=datasets/lorel_sim
 
-As the original collection (lorel-reference.md, lorel-env-facts.md sections 6-7): each episode
+As the original collection: each episode
 is the collection reset, then 20 uniformly random actions in the action bounds (the rotation
 a[3] too, as stored in the original, although the env ignores it); frames before each action
 (render / 255, float32), actions and qpos are written to `data.hdf5` (`sim/ims`, `sim/actions`,
@@ -60,7 +60,7 @@ class Episode:
 
 
 def label_episode(start: np.ndarray, end: np.ndarray, rng: np.random.Generator) -> str:
-    """The original templated label of the change from `start` to `end` qpos (facts, section 7).
+    """The original templated label of the change from `start` to `end` qpos, as the original labels were made.
 
     Clauses in random order joined with "and", each word followed by a space; "do nothing"
     when no clause holds.

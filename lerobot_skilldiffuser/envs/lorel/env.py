@@ -1,4 +1,4 @@
-"""The LOReL Sawyer tabletop as a gymnasium env (lorel-env-facts.md, sections 4-6).
+"""The LOReL Sawyer tabletop as a gymnasium env (camera, control and resets as in the original).
 
 Without a task it is the data-collection env (collection reset, no success test); with an
 `EvalTask` it is the evaluation env: the evaluation reset of each sub-goal, `init` recorded after
@@ -14,10 +14,14 @@ objects interpenetrate):
 """
 
 import math
+import os
 
-import gymnasium as gym
-import mujoco
-import numpy as np
+# Headless rendering unless the user chose a backend; mujoco reads MUJOCO_GL when it is imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 
 from .scene import CAMERA, build_model
 from .tasks import (
@@ -35,7 +39,7 @@ from .tasks import (
     EvalTask,
 )
 
-# Facts, section 5: action bounds, scale, mocap box, hand orientation, frame skip.
+# LOReL: action bounds, scale, mocap box, hand orientation, frame skip.
 ACTION_LOW = np.array([-1.0, -1.0, -1.0, -math.pi, -1.0], dtype=np.float32)
 ACTION_HIGH = np.array([1.0, 1.0, 1.0, math.pi, 1.0], dtype=np.float32)
 ACTION_SCALE = 0.2
@@ -43,7 +47,7 @@ MOCAP_LOW = np.array([-0.3, 0.4, 0.0])
 MOCAP_HIGH = np.array([0.3, 0.8, 0.15])
 HAND_QUAT = np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0])
 FRAME_SKIP = 5
-# Facts, section 6: the collection reset.
+# LOReL: the collection reset.
 HAND_HOME = np.array([0.0, 0.5, 0.07])  # with probability HOME_PROBABILITY
 HOME_PROBABILITY = 0.5
 HAND_AREA_CENTER, HAND_AREA_HALF_WIDTH, HAND_HEIGHT = (-0.2, 0.65), 0.05, 0.07
@@ -61,7 +65,7 @@ COLLECTION_RANGES = {
     FAUCET: (-math.pi / 4, math.pi / 4),
     DRAWER: (-0.09, 0.0),
 }
-# Facts, section 6: the evaluation reset after the task edit.
+# LOReL: the evaluation reset after the task edit.
 EVAL_SETTLE_STEPS = 50
 # The movable objects, by the world child body holding their joints, and their qpos indices.
 OBJECT_BODIES = {

@@ -1,4 +1,4 @@
-"""The LOReL Sawyer tabletop as MJCF for MuJoCo 3, built from lorel-env-facts.md.
+"""The LOReL Sawyer tabletop as MJCF for MuJoCo 3, built from facts gathered from the LOReL paper and code.
 
 The scene XML below is ours. It includes, from the installed `metaworld` package (MIT), the
 asset/default files and the Sawyer, drawer and faucet bodies, then patches them with
@@ -20,16 +20,16 @@ OBJECTS_DIR = ASSETS_DIR / "objects" / "assets"
 CAMERA = "cam0"
 HAND_BODY = "hand"
 MOCAP_BODY = "mocap"
-# Facts, section 1: LOReL's robot base and hand offsets (Meta-World v3: (0, 0, 0) and 0.12).
+# LOReL: LOReL's robot base and hand offsets (Meta-World v3: (0, 0, 0) and 0.12).
 ROBOT_BASE_POS = (0.0, -0.2, -0.3)
 HAND_POS = (0.0, 0.0, 0.05)
-# Facts, section 3: LOReL's gripper pad solimp (Meta-World v3: (0.95, 0.99, 0.01)).
+# LOReL: LOReL's gripper pad solimp (Meta-World v3: (0.95, 0.99, 0.01)).
 PAD_SOLIMP = (0.9, 0.9, 0.01, 0.5, 2.0)
 PAD_GEOMS = ("rightpad_geom", "leftpad_geom")
-# Facts, section 2: drawer slide damping 20 (Meta-World v3: 2).
+# LOReL: drawer slide damping 20 (Meta-World v3: 2).
 DRAWER_JOINT = "goal_slidey"
 DRAWER_DAMPING = 20.0
-# Facts, section 3: white faucet handle, and two Meta-World sites LOReL does not show.
+# LOReL: white faucet handle, and two Meta-World sites LOReL does not show.
 FAUCET_HANDLE_MATERIAL = "faucet_white"
 FAUCET_HIDDEN_SITES = ("handleStartClose", "handleStartOpen")
 
@@ -112,7 +112,7 @@ _SCENE_XML = """
 </mujoco>
 """
 
-# Facts, sections 2-3: a mug body at the world origin on two unlimited world-axis slides
+# LOReL: a mug body at the world origin on two unlimited world-axis slides
 # (damping 200, no range: a written range would switch the limit on), a 10 kg body cylinder and
 # a 1 kg vertical handle cylinder, visual mug and handle meshes (handle not rotated).
 _MUG_XML = """

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# qpos layout (lorel-env-facts.md, section 2).
+# qpos layout of the LOReL Sawyer scene.
 WHITE_MUG_X, WHITE_MUG_Y, BLACK_MUG_X, BLACK_MUG_Y = 9, 10, 11, 12
 FAUCET = 13
 DRAWER = 14
