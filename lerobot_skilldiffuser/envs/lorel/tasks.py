@@ -12,7 +12,7 @@ import numpy as np
 WHITE_MUG_X, WHITE_MUG_Y, BLACK_MUG_X, BLACK_MUG_Y = 9, 10, 11, 12
 FAUCET = 13
 DRAWER = 14
-# Facts, sections 7-8: mugs and drawer must move more than 2 cm, the faucet more than pi/10.
+# LOReL: mugs and drawer must move more than 2 cm, the faucet more than pi/10.
 MOVE_THRESHOLD = 0.02
 TURN_THRESHOLD = math.pi / 10
 EPISODE_LENGTH = 20
