@@ -29,7 +29,7 @@ from .hub import build_model_card
 from .nn_utils import make_mlp
 from .planner import SkillConditionedPlanner, make_noise_scheduler
 from .skills import SkillCodebook, SkillPredictor
-from .text_encoder import FrozenTextEncoder
+from .text_encoder import FrozenTextEncoder, instruction_list
 from .vision import ObservationEncoder
 
 TASK = "task"
@@ -318,15 +318,7 @@ class SkillDiffuserModel(nn.Module):
 
 
 def _tasks(batch: dict) -> list[str]:
-    tasks = batch.get(TASK)
-    if isinstance(tasks, str):
-        tasks = [tasks]
-    if not tasks or not all(isinstance(task, str) and task.strip() for task in tasks):
-        raise ValueError(
-            "SkillDiffuser needs a non-empty language instruction per sample in `batch['task']`; "
-            f"got {tasks!r}. Datasets provide it from their tasks; envs through `task_description`."
-        )
-    return tasks
+    return instruction_list(batch.get(TASK))
 
 
 def _padding_mask(batch: dict, key: str, shape: torch.Size, offset: int) -> Tensor | None:

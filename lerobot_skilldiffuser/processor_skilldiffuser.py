@@ -22,6 +22,7 @@ from lerobot.processor import (
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
 from .configuration_skilldiffuser import SkillDiffuserConfig
+from .text_encoder import instruction_list
 
 INSTRUCTION_CHECK_STEP = "skilldiffuser_instruction_check"
 
@@ -33,13 +34,7 @@ class InstructionCheckProcessorStep(ProcessorStep):
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         complementary = transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
-        task = complementary.get("task")
-        tasks = [task] if isinstance(task, str) else task
-        if not tasks or not all(isinstance(t, str) and t.strip() for t in tasks):
-            raise ValueError(
-                "SkillDiffuser needs a non-empty language instruction (`task`) for every sample, "
-                f"got {task!r}. Datasets provide it from their tasks; envs through `task_description`."
-            )
+        instruction_list(complementary.get("task"))
         return transition
 
     def transform_features(
