@@ -58,13 +58,13 @@ def main() -> None:
     policy = paper_policy()
     config = policy.config
     trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
-    ema = sum(p.numel() for p in policy.model.ema_planner.parameters())
+    ema = sum(p.numel() for p in policy.model.ema.parameters())
     print(f"torch threads: {args.threads}")
     print(f"trainable parameters: {trainable / 1e6:.2f} M (paper: about 60 M)")
     for name in ("observation_encoder", "skill_predictor", "codebook", "planner", "inverse_dynamics"):
         count = sum(p.numel() for p in getattr(policy.model, name).parameters())
         print(f"  {name}: {count / 1e6:.3f} M")
-    print(f"EMA copy of the planner (not trained; it samples the plans): {ema / 1e6:.2f} M")
+    print(f"EMA copy of the trained networks (not trained; it plans): {ema / 1e6:.2f} M")
 
     frames = config.n_obs_steps + config.horizon - 1
     batch = {

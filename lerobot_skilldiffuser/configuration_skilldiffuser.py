@@ -8,8 +8,10 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig, DiffuserSchedulerConfig
+from lerobot.utils.constants import OBS_STATE
 
 NOISE_SCHEDULERS = ("DDPM", "DDIM")
+PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 LOREL_CONV_BACKBONE = "lorel_conv"
 
 
@@ -17,6 +19,14 @@ LOREL_CONV_BACKBONE = "lorel_conv"
 @dataclass
 class SkillDiffuserConfig(PreTrainedConfig):
     """Configuration class for SkillDiffuserPolicy.
+
+    Defaults are the paper's LOReL setup, except where the paper's choice kept the method from
+    learning (measured on the learning benchmark; README "Results" and configs/README.md):
+    the planner predicts the clean plan, not the noise (`prediction_type`); the current state is
+    also a global condition of the planner (`condition_on_current_state`); the skill predictor has
+    no dropout and dead skill codes are revived (`skill_predictor_dropout`,
+    `codebook_dead_code_ratio`); the EMA copy covers every trained network; the observation
+    encoder has its own learning rate (`observation_encoder_lr`).
 
     The policy works in chunks of `horizon` steps. For each chunk a skill predictor reads the
     language instruction and the last `n_obs_steps` observations, its output is snapped to one
@@ -47,7 +57,9 @@ class SkillDiffuserConfig(PreTrainedConfig):
             paper plans from images only.
         hidden_dim: Width of the skill predictor and of the latent states.
         skill_predictor_layers / skill_predictor_heads / skill_predictor_mlp_dim /
-        skill_predictor_dropout: The skill predictor transformer.
+        skill_predictor_dropout: The skill predictor transformer. The paper's dropout of 0.1
+            right before the quantizer picks codes at random in training (the skill vectors
+            differ less than the dropout noise), so the planner learns to ignore the skill.
         num_skills: Codebook size K.
         skill_code_dim: Codebook vectors live in this dim (the skill is projected in and out).
         codebook_decay: EMA decay of the codebook updates.
@@ -55,11 +67,18 @@ class SkillDiffuserConfig(PreTrainedConfig):
             (otherwise from random data points).
         codebook_kmeans_iters: k-means iterations of that initialisation.
         commitment_weight: Weight of the commitment loss MSE(sg[code], skill).
+        codebook_dead_code_ratio: In training, a code whose EMA assignment count falls below this
+            share of the mean count is moved to a random skill vector of the batch (0: never).
+            Without it the skills collapse to one code.
         unet_dim / unet_dim_mults / unet_kernel_size / unet_n_groups: The temporal U-Net.
         condition_mlp_dim: Hidden width of the skill-condition MLP.
         condition_dropout: Probability of dropping the skill condition in training
             (classifier-free guidance).
-        guidance_weight: w in eps = eps_uncond + w * (eps_cond - eps_uncond).
+        guidance_weight: w in out = out_uncond + w * (out_cond - out_uncond).
+        condition_on_current_state: Also condition every U-Net block on an embedding of the current
+            latent (added to the time embedding), besides fixing the plan's first state to it.
+            Through it the diffusion loss trains the encoder to represent what the plan depends
+            on (object and goal positions); the planned latents themselves stay detached.
         noise_scheduler_type: "DDPM" or "DDIM" (diffusers schedulers).
         num_train_timesteps: Diffusion steps of the forward process.
         beta_schedule: diffusers beta schedule ("squaredcos_cap_v2" is the cosine schedule).
@@ -67,12 +86,21 @@ class SkillDiffuserConfig(PreTrainedConfig):
             step. Latent states are squashed into (-1, 1) (tanh of a LayerNorm), so the paper's
             clip at 1 keeps them in range.
         num_inference_steps: Denoising steps at sampling time; None means num_train_timesteps.
-        planner_ema_decay / planner_ema_update_every / planner_ema_start_step: The EMA copy of
-            the planner used for sampling. Before the start step it is a plain copy.
+        prediction_type: What the planner predicts: "sample" (the clean plan), "epsilon" (the
+            noise, as in the paper) or "v_prediction". Consecutive latents differ by a few
+            percent of their spread; predicting the noise cannot resolve such steps.
+        planner_ema_decay / planner_ema_update_every / planner_ema_start_step: The EMA copy of the
+            trained networks (encoder, skill predictor, planner, inverse dynamics) that plans.
+            Before the start step it is a plain copy; a decay of 0 keeps it equal to the trained
+            networks.
         inverse_dynamics_hidden_dims: Hidden widths of the inverse-dynamics MLP.
         diffusion_loss_weight: lambda in commitment + lambda * diffusion + inverse dynamics.
-        skill_predictor_lr / planner_lr / inverse_dynamics_lr: Learning rates of the three
-            parameter groups (Adam).
+        plan_quality_every / plan_quality_batch_size: Every this many training steps (0: never),
+            sample plans for the first chunks of the batch and log the plan quality, the first
+            action's plan quality and the skill-task mutual information (see `diagnostics`).
+        planner_lr / observation_encoder_lr / skill_predictor_lr / inverse_dynamics_lr: Learning
+            rates of the four parameter groups (Adam). The planner's is the optimizer's own
+            (`--optimizer.lr`); in the paper's code the encoder sat in the skill predictor's group.
     """
 
     # Inputs / output structure.
@@ -105,7 +133,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     skill_predictor_layers: int = 1
     skill_predictor_heads: int = 4
     skill_predictor_mlp_dim: int = 512
-    skill_predictor_dropout: float = 0.1
+    skill_predictor_dropout: float = 0.0
 
     # Skill codebook.
     num_skills: int = 20
@@ -114,6 +142,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     codebook_kmeans_init: bool = True
     codebook_kmeans_iters: int = 10
     commitment_weight: float = 0.25
+    codebook_dead_code_ratio: float = 0.1
 
     # Diffusion planner.
     unet_dim: int = 128
@@ -123,6 +152,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     condition_mlp_dim: int = 512
     condition_dropout: float = 0.25
     guidance_weight: float = 1.2
+    condition_on_current_state: bool = True
 
     # Noise scheduler.
     noise_scheduler_type: str = "DDPM"
@@ -131,6 +161,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     clip_sample: bool = True
     clip_sample_range: float = 1.0
     num_inference_steps: int | None = None
+    prediction_type: str = "sample"
 
     # EMA copy of the planner.
     planner_ema_decay: float = 0.995
@@ -143,8 +174,13 @@ class SkillDiffuserConfig(PreTrainedConfig):
     # Loss.
     diffusion_loss_weight: float = 0.005
 
+    # Plan quality logged during training (0: never), on this many chunks of the batch.
+    plan_quality_every: int = 500
+    plan_quality_batch_size: int = 16
+
     # Training presets.
     skill_predictor_lr: float = 1e-6
+    observation_encoder_lr: float = 1e-4
     planner_lr: float = 1e-3
     inverse_dynamics_lr: float = 1e-3
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
@@ -184,6 +220,10 @@ class SkillDiffuserConfig(PreTrainedConfig):
             raise ValueError(
                 f"`pretrained_backbone_weights` needs a torchvision backbone, not '{LOREL_CONV_BACKBONE}'."
             )
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"`prediction_type` must be one of {PREDICTION_TYPES}. Got {self.prediction_type=}")
+        if not 0.0 <= self.codebook_dead_code_ratio < 1.0:
+            raise ValueError(f"`codebook_dead_code_ratio` must be in [0, 1). Got {self.codebook_dead_code_ratio=}")
         if not 0.0 <= self.condition_dropout < 1.0:
             raise ValueError(f"`condition_dropout` must be in [0, 1). Got {self.condition_dropout=}")
         if self.num_skills < 2:
@@ -197,6 +237,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
             raise ValueError(
                 f"`num_inference_steps` must be in [1, num_train_timesteps]. Got {self.num_inference_steps=}"
             )
+
+    @property
+    def observation_keys(self) -> list[str]:
+        """The observation features the policy reads: every camera, and the state when `use_state`."""
+        return list(self.image_features) + ([OBS_STATE] if self.use_state else [])
 
     @property
     def drop_n_last_frames(self) -> int:

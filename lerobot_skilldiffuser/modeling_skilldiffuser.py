@@ -21,10 +21,11 @@ import torch.nn.functional as F  # noqa: N812
 from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
 from .configuration_skilldiffuser import SkillDiffuserConfig
+from .diagnostics import plan_quality
 from .hub import build_model_card
 from .nn_utils import make_mlp
 from .planner import SkillConditionedPlanner, make_noise_scheduler
@@ -33,6 +34,8 @@ from .text_encoder import FrozenTextEncoder, instruction_list
 from .vision import ObservationEncoder
 
 TASK = "task"
+# The networks trained by gradient, of which the model keeps an EMA copy for planning.
+EMA_NETWORKS = ("observation_encoder", "skill_predictor", "planner", "inverse_dynamics")
 
 
 class SkillDiffuserPolicy(PreTrainedPolicy):
@@ -59,16 +62,9 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
 
     def reset(self):
         """Clear the observation history and the action queue. Call it on `env.reset()`."""
-        self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self._observation_keys}
+        self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.config.observation_keys}
         self._queues[ACTION] = deque(maxlen=self.config.replan_every)
         self.current_skill = None
-
-    @property
-    def _observation_keys(self) -> list[str]:
-        keys = list(self.config.image_features)
-        if self.config.use_state:
-            keys.append(OBS_STATE)
-        return keys
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """A SkillDiffuser card (paper, data, command, codebook usage, eval results), rendered offline."""
@@ -123,11 +119,12 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
         return self._queues[ACTION].popleft()
 
     def _push_history(self, batch: dict[str, Tensor | list[str]]) -> dict[str, Tensor]:
-        missing = [key for key in self._observation_keys if key not in batch]
+        keys = self.config.observation_keys
+        missing = [key for key in keys if key not in batch]
         if missing:
             raise ValueError(f"SkillDiffuser needs the observation keys {missing}, absent from the batch.")
-        self._queues = populate_queues(self._queues, {key: batch[key] for key in self._observation_keys})
-        return {key: torch.stack(list(self._queues[key]), dim=1) for key in self._observation_keys}
+        self._queues = populate_queues(self._queues, {key: batch[key] for key in keys})
+        return {key: torch.stack(list(self._queues[key]), dim=1) for key in keys}
 
     def _plan(
         self, history: dict[str, Tensor], tasks: list[str], noise: Tensor | None, skill_index: Tensor | None
@@ -148,44 +145,74 @@ class SkillDiffuserModel(nn.Module):
         self.skill_predictor = SkillPredictor(config, text_dim=self.text_encoder.hidden_size)
         self.codebook = SkillCodebook(config)
         self.planner = SkillConditionedPlanner(config)
-        self.ema_planner = copy.deepcopy(self.planner).requires_grad_(False)
         self.inverse_dynamics = make_mlp(
             [2 * config.hidden_dim, *config.inverse_dynamics_hidden_dims, config.action_feature.shape[0]]
         )
+        # The EMA copy that plans: every trained network, not the planner alone. The planner's
+        # targets are the encoder's latents, which move as the encoder trains; a planner averaged
+        # over past steps only fits latents averaged the same way, and the inverse dynamics that
+        # decodes them must come from the same average.
+        self.ema = nn.ModuleDict(
+            {name: copy.deepcopy(getattr(self, name)) for name in EMA_NETWORKS}
+        ).requires_grad_(False)
         self.noise_scheduler = make_noise_scheduler(config)
         # Optimizer steps seen by the EMA; a buffer, so that it survives checkpoints.
         self.register_buffer("planner_ema_step", torch.zeros((), dtype=torch.long))
 
     def optim_groups(self) -> list[dict]:
-        skill_modules = [self.observation_encoder, self.skill_predictor, self.codebook]
+        """One Adam group per part; the planner's comes first and takes the optimizer's own `lr`
+        (`--optimizer.lr`, preset to `planner_lr`), so that lerobot-train logs the planner's rate."""
+        config = self.config
         return [
-            {"params": _trainable(*skill_modules), "lr": self.config.skill_predictor_lr},
-            {"params": _trainable(self.planner), "lr": self.config.planner_lr},
-            {"params": _trainable(self.inverse_dynamics), "lr": self.config.inverse_dynamics_lr},
+            {"params": _trainable(self.planner)},
+            {"params": _trainable(self.observation_encoder), "lr": config.observation_encoder_lr},
+            {"params": _trainable(self.skill_predictor, self.codebook), "lr": config.skill_predictor_lr},
+            {"params": _trainable(self.inverse_dynamics), "lr": config.inverse_dynamics_lr},
         ]
 
     # Latent states and skills.
 
-    def encode_states(self, observations: dict[str, Tensor]) -> Tensor:
+    def network(self, name: str, ema: bool) -> nn.Module:
+        """One of `EMA_NETWORKS`: the trained copy, or with `ema` the EMA copy that plans."""
+        return self.ema[name] if ema else getattr(self, name)
+
+    def encode_states(self, observations: dict[str, Tensor], ema: bool = False) -> Tensor:
         """Observations (B, T, ...) -> state embeddings (B, T, hidden)."""
-        return self.observation_encoder(observations)
+        return self.network("observation_encoder", ema)(observations)
 
     @staticmethod
     def to_latent(state_embeddings: Tensor) -> Tensor:
         """The planner's latent states: LayerNorm'd state embeddings squashed into (-1, 1)."""
         return torch.tanh(F.layer_norm(state_embeddings, state_embeddings.shape[-1:]))
 
-    def skill_vector(self, state_history: Tensor, tasks: list[str]) -> Tensor:
+    def skill_vector(self, state_history: Tensor, tasks: list[str], ema: bool = False) -> Tensor:
         """State history (B, n_obs_steps, hidden) and instructions -> unquantized skill (B, hidden)."""
         text_features, text_padding = self.text_encoder(tasks, state_history.device)
-        return self.skill_predictor(text_features, text_padding, state_history)
+        return self.network("skill_predictor", ema)(text_features, text_padding, state_history)
 
     def predict_skill(self, observations: dict[str, Tensor], tasks: list[str]) -> Tensor:
-        """Observation history (B, n_obs_steps, ...) -> skill index (B,)."""
-        _, indices, _ = self.codebook(self.skill_vector(self.encode_states(observations), tasks))
+        """Observation history (B, n_obs_steps, ...) -> skill index (B,), with the EMA networks."""
+        states = self.encode_states(observations, ema=True)
+        _, indices, _ = self.codebook(self.skill_vector(states, tasks, ema=True))
         return indices
 
     # Training.
+
+    def observations_from_batch(self, batch: dict) -> dict[str, Tensor]:
+        """The observation frames (B, n_obs_steps + H - 1, ...) the model reads from a training batch."""
+        config = self.config
+        expected_frames = config.n_obs_steps + config.horizon - 1
+        observations = {}
+        for key in config.observation_keys:
+            if key not in batch:
+                raise ValueError(f"SkillDiffuser needs `{key}` in the training batch.")
+            if batch[key].shape[1] != expected_frames:
+                raise ValueError(
+                    f"`{key}` has {batch[key].shape[1]} frames per sample, expected n_obs_steps + horizon - 1 = "
+                    f"{expected_frames}: load the dataset with the policy's `observation_delta_indices`."
+                )
+            observations[key] = batch[key]
+        return observations
 
     def compute_loss(self, batch: dict) -> tuple[Tensor, dict[str, float]]:
         """
@@ -195,22 +222,13 @@ class SkillDiffuserModel(nn.Module):
                 frame and the H - 1 frames after it; `action` (B, H - 1, action_dim); lerobot's
                 `*_is_pad` masks when present.
         Returns:
-            The total loss and a dict of floats: each loss term and the codebook usage of the batch.
+            The total loss and a dict of floats: each loss term and the codebook usage of the batch;
+            every `plan_quality_every` steps also the plan quality (see `diagnostics`).
         """
         config = self.config
         tasks = _tasks(batch)
-        n_obs, horizon = config.n_obs_steps, config.horizon
-        expected_frames = n_obs + horizon - 1
-        observations = {}
-        for key in self.observation_encoder.image_keys + ([OBS_STATE] if config.use_state else []):
-            if key not in batch:
-                raise ValueError(f"SkillDiffuser needs `{key}` in the training batch.")
-            if batch[key].shape[1] != expected_frames:
-                raise ValueError(
-                    f"`{key}` has {batch[key].shape[1]} frames per sample, expected n_obs_steps + horizon - 1 = "
-                    f"{expected_frames}: load the dataset with the policy's `observation_delta_indices`."
-                )
-            observations[key] = batch[key]
+        n_obs = config.n_obs_steps
+        observations = self.observations_from_batch(batch)
         if ACTION not in batch:
             raise ValueError("SkillDiffuser needs `action` in the training batch.")
 
@@ -220,9 +238,9 @@ class SkillDiffuserModel(nn.Module):
         latents = self.to_latent(states[:, n_obs - 1 :])  # (B, H, hidden)
 
         plan_is_pad = _padding_mask(batch, self.observation_encoder.image_keys[0], latents.shape[:2], n_obs - 1)
-        diffusion_loss = self._diffusion_loss(latents.detach(), quantized, plan_is_pad)
+        diffusion_loss = self._diffusion_loss(latents.detach(), latents[:, 0], quantized, plan_is_pad)
 
-        predicted_actions = self.inverse_dynamics(torch.cat([latents[:, :-1], latents[:, 1:]], dim=-1))
+        predicted_actions = self.decode_actions(latents)  # (B, H - 1, action_dim)
         action_is_pad = batch.get(f"{ACTION}_is_pad")
         inverse_dynamics_loss = _masked_mse(predicted_actions, batch[ACTION], action_is_pad)
 
@@ -233,10 +251,32 @@ class SkillDiffuserModel(nn.Module):
             "inverse_dynamics_loss": inverse_dynamics_loss.item(),
             **self.codebook.usage(indices),
         }
+        step = int(self.planner_ema_step)
+        if config.plan_quality_every > 0 and step > 0 and step % config.plan_quality_every == 0:
+            info.update(self._plan_quality_probe(batch, seed=step))
         return loss, info
 
-    def _diffusion_loss(self, latents: Tensor, skill: Tensor, plan_is_pad: Tensor | None) -> Tensor:
-        """Epsilon-prediction loss on latent plans (B, H, D); the first state is given, not denoised."""
+    def _plan_quality_probe(self, batch: dict, seed: int) -> dict[str, float]:
+        """Plan quality on the first `plan_quality_batch_size` chunks of a training batch."""
+        size = self.config.plan_quality_batch_size
+        keys = [*self.config.observation_keys, ACTION, f"{ACTION}_is_pad", TASK]
+        probe = {key: batch[key][:size] for key in keys if key in batch}
+        generator = torch.Generator(device=batch[ACTION].device).manual_seed(seed)
+        quality = plan_quality(self, probe, generator=generator)
+        return {
+            "plan_quality": quality.plan,
+            "first_action_quality": quality.first_action,
+            "skill_task_mi": quality.skill_task_mutual_information,
+        }
+
+    def _diffusion_loss(
+        self, latents: Tensor, current_state: Tensor, skill: Tensor, plan_is_pad: Tensor | None
+    ) -> Tensor:
+        """Denoising loss on detached latent plans (B, H, D); the first state is given, not denoised.
+
+        `current_state` (B, D) is the plan's first latent with its gradient: through the planner's
+        state condition the diffusion loss trains the encoder to represent what the plan depends on.
+        """
         batch_size = latents.shape[0]
         noise = torch.randn_like(latents)
         timestep = torch.randint(
@@ -247,9 +287,14 @@ class SkillDiffuserModel(nn.Module):
         keep_condition = torch.bernoulli(
             torch.full((batch_size,), 1.0 - self.config.condition_dropout, device=latents.device)
         )
-        predicted = self.planner(noisy, timestep, skill, keep_condition)
+        predicted = self.planner(noisy, timestep, skill, keep_condition, current_state)
+        target = {
+            "epsilon": noise,
+            "sample": latents,
+            "v_prediction": self.noise_scheduler.get_velocity(latents, noise, timestep),
+        }[self.config.prediction_type]
         is_pad = torch.zeros_like(latents[..., 0], dtype=torch.bool) if plan_is_pad is None else plan_is_pad
-        return _masked_mse(predicted[:, 1:], noise[:, 1:], is_pad[:, 1:])
+        return _masked_mse(predicted[:, 1:], target[:, 1:], is_pad[:, 1:])
 
     @torch.no_grad()
     def update_planner_ema(self) -> None:
@@ -257,41 +302,66 @@ class SkillDiffuserModel(nn.Module):
         step = int(self.planner_ema_step)
         if step % self.config.planner_ema_update_every != 0:
             return
-        for ema_tensor, tensor in _paired_tensors(self.ema_planner, self.planner):
-            if step < self.config.planner_ema_start_step:
-                ema_tensor.copy_(tensor)
-            else:
-                ema_tensor.lerp_(tensor, 1.0 - self.config.planner_ema_decay)
+        averaging = step >= self.config.planner_ema_start_step
+        for name in EMA_NETWORKS:
+            ema_network, network = self.ema[name], getattr(self, name)
+            for ema_param, param in zip(ema_network.parameters(), network.parameters(), strict=True):
+                if averaging:
+                    ema_param.lerp_(param, 1.0 - self.config.planner_ema_decay)
+                else:
+                    ema_param.copy_(param)
+            # Buffers (normalization statistics, counters) are copied, not averaged.
+            for ema_buffer, buffer in zip(ema_network.buffers(), network.buffers(), strict=True):
+                ema_buffer.copy_(buffer)
 
     # Planning.
 
-    def guided_noise(self, noisy_plan: Tensor, timestep: Tensor, skill: Tensor) -> Tensor:
-        """Classifier-free guidance with the EMA planner: eps_u + w * (eps_c - eps_u), shapes (B, H, D)."""
+    def guided_prediction(self, noisy_plan: Tensor, timestep: Tensor, skill: Tensor) -> Tensor:
+        """Classifier-free guidance with the EMA planner: u + w * (c - u), shapes (B, H, D)."""
         batch_size = noisy_plan.shape[0]
         keep = torch.cat([torch.ones(batch_size), torch.zeros(batch_size)]).to(noisy_plan.device)
-        eps = self.ema_planner(
-            noisy_plan.repeat(2, 1, 1), timestep.repeat(2), skill.repeat(2, 1), keep
+        current_state = noisy_plan[:, 0].repeat(2, 1)
+        eps = self.ema["planner"](
+            noisy_plan.repeat(2, 1, 1), timestep.repeat(2), skill.repeat(2, 1), keep, current_state
         )
         eps_conditional, eps_unconditional = eps.chunk(2)
         return eps_unconditional + self.config.guidance_weight * (eps_conditional - eps_unconditional)
 
-    def sample_plan(self, current_latent: Tensor, skill: Tensor, noise: Tensor | None = None) -> Tensor:
-        """Denoise a latent plan (B, H, D) whose first state is `current_latent` (B, D)."""
+    def sample_plan(
+        self,
+        current_latent: Tensor,
+        skill: Tensor,
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Denoise a latent plan (B, H, D) whose first state is `current_latent` (B, D).
+
+        `noise` (B, H, D) is the initial plan; otherwise it is drawn, from `generator` when given
+        (which then also draws the sampler's own noise), so that a plan can be reproduced without
+        touching the global RNG.
+        """
         batch_size, dim = current_latent.shape
         scheduler = self.noise_scheduler
         scheduler.set_timesteps(self.config.num_inference_steps or self.config.num_train_timesteps)
         # 1. Start from Gaussian noise.
-        plan = noise if noise is not None else torch.randn(
-            batch_size, self.config.horizon, dim, device=current_latent.device
-        )
+        if noise is None:
+            noise = torch.randn(
+                batch_size, self.config.horizon, dim, device=current_latent.device, generator=generator
+            )
+        plan = noise
         for t in scheduler.timesteps:
             # 2. Fix the first state to the current latent (inpainting).
             plan = torch.cat([current_latent[:, None], plan[:, 1:]], dim=1)
-            # 3. Predict the noise with classifier-free guidance and step back.
+            # 3. Predict with classifier-free guidance and step back.
             timestep = torch.full((batch_size,), int(t), dtype=torch.long, device=plan.device)
-            eps = self.guided_noise(plan, timestep, skill)
-            plan = scheduler.step(eps, t, plan).prev_sample
+            prediction = self.guided_prediction(plan, timestep, skill)
+            plan = scheduler.step(prediction, t, plan, generator=generator).prev_sample
         return torch.cat([current_latent[:, None], plan[:, 1:]], dim=1)
+
+    def decode_actions(self, latent_plan: Tensor, ema: bool = False) -> Tensor:
+        """Inverse dynamics on each pair of consecutive latent states: (B, H, D) -> (B, H - 1, action_dim)."""
+        pairs = torch.cat([latent_plan[:, :-1], latent_plan[:, 1:]], dim=-1)  # (B, H - 1, 2D)
+        return self.network("inverse_dynamics", ema)(pairs)
 
     def plan(
         self,
@@ -299,19 +369,21 @@ class SkillDiffuserModel(nn.Module):
         tasks: list[str],
         noise: Tensor | None = None,
         skill_index: Tensor | None = None,
+        generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Observation history (B, n_obs_steps, ...) -> actions (B, H - 1, action_dim) and skill indices (B,).
 
-        With `skill_index` (B,) the plan uses those codebook entries instead of the predicted skill.
-        Actions are in the normalized space, clamped to [-1, 1] when actions are min-max normalized.
+        Plans with the EMA networks. With `skill_index` (B,) the plan uses those codebook entries
+        instead of the predicted skill. Actions are in the normalized space, clamped to [-1, 1]
+        when actions are min-max normalized.
         """
-        states = self.encode_states(observations)  # (B, n_obs, hidden)
+        states = self.encode_states(observations, ema=True)  # (B, n_obs, hidden)
         if skill_index is None:
-            skill, skill_index, _ = self.codebook(self.skill_vector(states, tasks))
+            skill, skill_index, _ = self.codebook(self.skill_vector(states, tasks, ema=True))
         else:
             skill = self.codebook.embed(skill_index.to(states.device))
-        latent_plan = self.sample_plan(self.to_latent(states[:, -1]), skill, noise)  # (B, H, hidden)
-        actions = self.inverse_dynamics(torch.cat([latent_plan[:, :-1], latent_plan[:, 1:]], dim=-1))
+        latent_plan = self.sample_plan(self.to_latent(states[:, -1]), skill, noise, generator)  # (B, H, hidden)
+        actions = self.decode_actions(latent_plan, ema=True)
         if self.config.normalization_mapping["ACTION"] == NormalizationMode.MIN_MAX:
             actions = actions.clamp(-1.0, 1.0)
         return actions, skill_index
@@ -339,7 +411,3 @@ def _masked_mse(prediction: Tensor, target: Tensor, is_pad: Tensor | None) -> Te
 def _trainable(*modules: nn.Module) -> list[nn.Parameter]:
     return [p for module in modules for p in module.parameters() if p.requires_grad]
 
-
-def _paired_tensors(target: nn.Module, source: nn.Module):
-    yield from zip(target.parameters(), source.parameters(), strict=True)
-    yield from zip(target.buffers(), source.buffers(), strict=True)

@@ -16,7 +16,7 @@ def make_noise_scheduler(config: SkillDiffuserConfig) -> DDPMScheduler | DDIMSch
         beta_schedule=config.beta_schedule,
         clip_sample=config.clip_sample,
         clip_sample_range=config.clip_sample_range,
-        prediction_type="epsilon",
+        prediction_type=config.prediction_type,
     )
 
 
@@ -73,10 +73,15 @@ class TemporalUnet(nn.Module):
             DiffusionConv1dBlock(dim, dim, kernel, groups), nn.Conv1d(dim, config.hidden_dim, 1)
         )
 
-    def forward(self, x: Tensor, timestep: Tensor, skill_embed: Tensor) -> Tensor:
-        """x (B, H, D), timestep (B,), skill_embed (B, unet_dim) -> predicted noise (B, H, D)."""
+    def forward(self, x: Tensor, timestep: Tensor, skill_embed: Tensor, state_embed: Tensor | None = None) -> Tensor:
+        """x (B, H, D), timestep (B,), skill_embed and state_embed (B, unet_dim) -> prediction (B, H, D).
+
+        `state_embed`, an embedding of the current state, is added to the time embedding.
+        """
         x = rearrange(x, "b h d -> b d h")
         time_embed = self.time_mlp(timestep)  # (B, unet_dim)
+        if state_embed is not None:
+            time_embed = time_embed + state_embed
         skips = []
         for block1, block2, downsample in self.down:
             x = block2(block1(x, time_embed, skill_embed), time_embed, skill_embed)
@@ -104,18 +109,32 @@ class SkillConditionedPlanner(nn.Module):
             nn.Mish(),
             nn.Linear(config.condition_mlp_dim, config.unet_dim),
         )
+        self.state_mlp = (
+            nn.Sequential(
+                nn.Linear(config.hidden_dim, config.condition_mlp_dim),
+                nn.Mish(),
+                nn.Linear(config.condition_mlp_dim, config.unet_dim),
+            )
+            if config.condition_on_current_state
+            else None
+        )
         self.unet = TemporalUnet(config)
 
-    def forward(self, noisy_plan: Tensor, timestep: Tensor, skill: Tensor, keep_condition: Tensor) -> Tensor:
+    def forward(
+        self, noisy_plan: Tensor, timestep: Tensor, skill: Tensor, keep_condition: Tensor, current_state: Tensor
+    ) -> Tensor:
         """
         Args:
             noisy_plan: (B, H, D) noisy latent states.
             timestep: (B,) diffusion step.
             skill: (B, hidden) quantized skill vector.
             keep_condition: (B,) 1.0 to condition on the skill, 0.0 to drop it.
+            current_state: (B, D) the current latent state, a global condition when
+                `condition_on_current_state` (classifier-free guidance never drops it).
         Returns:
-            (B, H, D) predicted noise.
+            (B, H, D) the prediction (`prediction_type`).
         """
         skill_embed = self.condition_mlp(skill) * keep_condition[:, None]
-        return self.unet(noisy_plan, timestep, skill_embed)
+        state_embed = self.state_mlp(current_state) if self.state_mlp is not None else None
+        return self.unet(noisy_plan, timestep, skill_embed, state_embed)
 

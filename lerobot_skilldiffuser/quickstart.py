@@ -1,17 +1,18 @@
 """The whole pipeline on a small built-in default, offline, on a CPU: collect, train, evaluate, report.
 
-    skilldiffuser-quickstart                          # about 10 minutes on a 2-core CPU
-    skilldiffuser-quickstart --output_dir=outputs/qs --train_steps=2000 --overwrite=true
+    skilldiffuser-quickstart                          # about 15 minutes on a 2-core CPU
+    skilldiffuser-quickstart --output_dir=outputs/qs --train_steps=1000 --overwrite=true
 
 It runs the real console scripts, one after the other, and prints each command:
 1. `skilldiffuser-convert mt10`: scripted-expert demos of a few MT10 tasks;
-2. `lerobot-train --policy.type=skilldiffuser`: a small SkillDiffuser for a few hundred steps;
-3. `lerobot-eval --env.type=mt10`: rollouts with the paper's instructions, planning with DDIM;
+2. `lerobot-train --config_path=configs/mt10_cpu.json`: the CPU-sized SkillDiffuser of the learning
+   benchmark (32x32 frames, the offline-packaged all-MiniLM-L6-v2 text encoder);
+3. `lerobot-eval --env.type=mt10`: rollouts with the paper's instructions and the checkpoint's own
+   inference settings;
 4. `skilldiffuser-eval-summary`: the per-task success table and bar chart.
-The text encoder is the offline-packaged all-MiniLM-L6-v2. A model this small trained this briefly
-is a smoke run of the pipeline, not a result: see configs/ for the paper's setups.
 """
 
+import json
 import os
 import shlex
 import shutil
@@ -23,8 +24,8 @@ from pathlib import Path
 
 import draccus
 
-OFFLINE_TEXT_ENCODER = "sentence-transformers/all-MiniLM-L6-v2"
 LOG_TAIL_LINES = 40
+DEFAULT_POLICY_CONFIG = Path("configs/mt10_cpu.json")
 
 
 @dataclass
@@ -36,38 +37,26 @@ class QuickstartConfig:
     # MT10 tasks to collect, train on and evaluate (comma list).
     tasks: str = "reach-v3,drawer-open-v3,button-press-topdown-v3"
     # Scripted-expert episodes collected per task.
-    episodes_per_task: int = 10
-    # Frame size of the collected data and of the evaluation env.
-    image_size: int = 32
+    episodes_per_task: int = 30
     # Steps after which an expert rollout, and an evaluation episode, is cut.
-    episode_steps: int = 150
+    episode_steps: int = 200
     # Parallel collection workers.
     workers: int = 2
-    # Training steps and batch size.
-    train_steps: int = 300
-    batch_size: int = 16
+    # The lerobot-train config (relative paths are taken from the current directory: run it from
+    # the repository root, as `make quickstart` does).
+    policy_config: Path = DEFAULT_POLICY_CONFIG
+    # Training steps (default: the config's).
+    train_steps: int | None = 2000
+    # Batch size (default: the config's).
+    batch_size: int | None = None
     # Evaluation episodes per task.
-    eval_episodes: int = 2
-    # DDIM denoising steps when planning at evaluation.
-    eval_denoising_steps: int = 10
-    # Frozen text encoder (hub id or directory); the default loads offline from its pip package.
-    text_encoder: str = OFFLINE_TEXT_ENCODER
+    eval_episodes: int = 5
+    # Frozen text encoder, hub id or directory (default: the config's).
+    text_encoder: str | None = None
     # Torch threads per process (OMP_NUM_THREADS). One thread per core, torch's default,
     # oversubscribes a small or busy CPU: on 2 busy cores a training step took 9 s with it and 0.5 s
     # with one thread.
     threads: int = 1
-
-
-# A small SkillDiffuser that trains in minutes on a CPU (6 convs suit 32x32 frames, the paper's 8
-# suit 64x64); every other value is the paper's.
-SMALL_POLICY = {
-    "image_encoder_channels": "[16,16,32,32,64,64]",
-    "image_encoder_mlp_dims": "[256,256]",
-    "unet_dim": "32",
-    "skill_predictor_lr": "1e-4",
-    "scheduler_warmup_steps": "50",
-    "planner_ema_start_step": "100",
-}
 
 
 def commands(cfg: QuickstartConfig) -> list[tuple[str, list[str]]]:
@@ -75,34 +64,35 @@ def commands(cfg: QuickstartConfig) -> list[tuple[str, list[str]]]:
     bin_dir = Path(sys.executable).parent
     dataset, train, evaluation = cfg.output_dir / "dataset", cfg.output_dir / "train", cfg.output_dir / "eval"
     checkpoint = train / "checkpoints" / "last" / "pretrained_model"
+    image_size = json.loads(cfg.policy_config.read_text())["policy"]["image_size"]
+    train_overrides = [
+        *([f"--steps={cfg.train_steps}", f"--save_freq={cfg.train_steps}"] if cfg.train_steps else []),
+        *([f"--batch_size={cfg.batch_size}"] if cfg.batch_size else []),
+        *([f"--policy.text_encoder_name={cfg.text_encoder}"] if cfg.text_encoder else []),
+    ]
     return [
         (
             "collect",
             [
                 str(bin_dir / "skilldiffuser-convert"), "mt10",
                 "--repo_id=local/mt10_quickstart", f"--root={dataset}", f"--tasks={cfg.tasks}",
-                f"--episodes_per_task={cfg.episodes_per_task}", f"--image_size={cfg.image_size}",
+                f"--episodes_per_task={cfg.episodes_per_task}", f"--image_size={image_size}",
                 f"--max_episode_steps={cfg.episode_steps}", f"--workers={cfg.workers}",
             ],
         ),
         (
             "train",
             [
-                str(bin_dir / "lerobot-train"), "--policy.type=skilldiffuser",
+                str(bin_dir / "lerobot-train"), f"--config_path={cfg.policy_config}",
                 "--dataset.repo_id=local/mt10_quickstart", f"--dataset.root={dataset}",
-                f"--output_dir={train}", f"--steps={cfg.train_steps}", f"--save_freq={cfg.train_steps}",
-                f"--batch_size={cfg.batch_size}", "--num_workers=1", "--log_freq=50",
-                "--policy.push_to_hub=false", "--policy.device=cpu", "--wandb.enable=false",
-                f"--policy.text_encoder_name={cfg.text_encoder}", f"--policy.image_size={cfg.image_size}",
-                *(f"--policy.{key}={value}" for key, value in SMALL_POLICY.items()),
+                f"--output_dir={train}", "--policy.device=cpu", *train_overrides,
             ],
         ),
         (
             "evaluate",
             [
                 str(bin_dir / "lerobot-eval"), f"--policy.path={checkpoint}",
-                "--policy.noise_scheduler_type=DDIM", f"--policy.num_inference_steps={cfg.eval_denoising_steps}",
-                "--env.type=mt10", f"--env.task={cfg.tasks}", f"--env.image_size={cfg.image_size}",
+                "--env.type=mt10", f"--env.task={cfg.tasks}", f"--env.image_size={image_size}",
                 f"--env.episode_length={cfg.episode_steps}", f"--eval.n_episodes={cfg.eval_episodes}",
                 "--eval.batch_size=1", f"--output_dir={evaluation}", "--policy.device=cpu",
             ],
@@ -129,6 +119,11 @@ def run_stage(name: str, argv: list[str], log_path: Path, threads: int) -> None:
 
 @draccus.wrap()
 def quickstart(cfg: QuickstartConfig) -> None:
+    if not cfg.policy_config.is_file():
+        sys.exit(
+            f"skilldiffuser-quickstart: no training config at {cfg.policy_config}; run it from the repository "
+            "root or pass --policy_config=PATH/TO/mt10_cpu.json"
+        )
     if cfg.output_dir.exists():
         if not cfg.overwrite:
             sys.exit(f"skilldiffuser-quickstart: {cfg.output_dir} exists; pass --overwrite=true to replace it")

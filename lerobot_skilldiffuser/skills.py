@@ -76,6 +76,7 @@ class SkillCodebook(nn.Module):
             kmeans_init=config.codebook_kmeans_init,
             kmeans_iters=config.codebook_kmeans_iters,
             commitment_weight=config.commitment_weight,
+            dead_code_threshold_ratio=config.codebook_dead_code_ratio,
             # The paper's plain straight-through estimator, not the library's default rotation trick.
             rotation_trick=False,
         )

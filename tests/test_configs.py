@@ -1,4 +1,5 @@
-"""The paper's training configs load through lerobot's own parser and train."""
+"""The training configs (the paper's two setups, the CPU benchmark's pair) load through lerobot's own
+parser and train."""
 
 import json
 from pathlib import Path
@@ -10,8 +11,8 @@ from tiny_setup import LEROBOT_TRAIN, run_command
 CONFIGS = Path(__file__).parent.parent / "configs"
 
 
-@pytest.mark.parametrize("name", ["lorel_sawyer", "mt10"])
-def test_paper_config_trains_two_steps(name, trained, text_encoder, tmp_path):
+@pytest.mark.parametrize("name", ["lorel_sawyer", "mt10", "mt10_cpu"])
+def test_skilldiffuser_config_trains_two_steps(name, trained, text_encoder, tmp_path):
     config_path = CONFIGS / f"{name}.json"
     paper = json.loads(config_path.read_text())
     output_dir = tmp_path / "train"
@@ -38,3 +39,27 @@ def test_paper_config_trains_two_steps(name, trained, text_encoder, tmp_path):
             assert saved["policy"][key] == value, key
     assert saved["batch_size"] == 2 and saved["steps"] == 2  # CLI overrides win over the file
     assert saved["scheduler"]["num_warmup_steps"] == paper["policy"]["scheduler_warmup_steps"]
+
+
+def test_cpu_diffusion_baseline_config_trains_two_steps(trained, tmp_path):
+    config_path = CONFIGS / "mt10_cpu_diffusion.json"
+    baseline = json.loads(config_path.read_text())
+    output_dir = tmp_path / "train"
+    run_command(
+        [
+            LEROBOT_TRAIN,
+            f"--config_path={config_path}",
+            "--dataset.repo_id=local/tiny",
+            f"--dataset.root={trained['dataset']}",
+            f"--output_dir={output_dir}",
+            "--steps=2",
+            "--save_freq=2",
+            "--batch_size=2",
+            "--num_workers=0",
+            "--policy.device=cpu",
+        ]
+    )
+    saved = json.loads((output_dir / "checkpoints" / "000002" / "pretrained_model" / "train_config.json").read_text())
+    assert saved["policy"]["type"] == "diffusion"
+    for key, value in baseline["policy"].items():
+        assert saved["policy"][key] == value, key

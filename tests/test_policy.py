@@ -68,7 +68,7 @@ def test_backward_reaches_every_learned_parameter(text_encoder):
         for param in group["params"]:
             assert param.grad is not None
         assert sum(param.grad.abs().sum() for param in group["params"]) > 0
-    for name, param in policy.model.ema_planner.named_parameters():
+    for name, param in policy.model.ema.named_parameters():
         assert param.grad is None, name
 
 
@@ -198,12 +198,58 @@ def test_guidance_weight_one_equals_conditional_prediction(text_encoder):
     plan = torch.randn(BATCH, policy.config.horizon, policy.config.hidden_dim)
     timestep = torch.full((BATCH,), 3)
     skill = torch.randn(BATCH, policy.config.hidden_dim)
-    conditional = model.ema_planner(plan, timestep, skill, torch.ones(BATCH))
-    unconditional = model.ema_planner(plan, timestep, skill, torch.zeros(BATCH))
-    torch.testing.assert_close(model.guided_noise(plan, timestep, skill), conditional)
+    planner = model.ema["planner"]
+    conditional = planner(plan, timestep, skill, torch.ones(BATCH), plan[:, 0])
+    unconditional = planner(plan, timestep, skill, torch.zeros(BATCH), plan[:, 0])
+    torch.testing.assert_close(model.guided_prediction(plan, timestep, skill), conditional)
     assert not torch.allclose(conditional, unconditional)
     model.config.guidance_weight = 2.0
-    torch.testing.assert_close(model.guided_noise(plan, timestep, skill), 2 * conditional - unconditional)
+    torch.testing.assert_close(model.guided_prediction(plan, timestep, skill), 2 * conditional - unconditional)
+
+
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
+def test_diffusion_loss_targets_what_the_planner_predicts(text_encoder, prediction_type):
+    torch.manual_seed(0)
+    model = SkillDiffuserPolicy(tiny_config(text_encoder, prediction_type=prediction_type)).model
+    config = model.config
+    latents = torch.rand(BATCH, config.horizon, config.hidden_dim) * 2 - 1
+    skill = torch.randn(BATCH, config.hidden_dim)
+    drawn = {}
+
+    def add_noise(sample, noise, timestep):
+        drawn.update(noise=noise, timestep=timestep)
+        return sample + noise
+
+    model.noise_scheduler.add_noise = add_noise
+    # A planner that returns the exact target makes the loss vanish; any other output does not.
+    targets = {
+        "epsilon": lambda: drawn["noise"],
+        "sample": lambda: latents,
+        "v_prediction": lambda: type(model.noise_scheduler).get_velocity(
+            model.noise_scheduler, latents, drawn["noise"], drawn["timestep"]
+        ),
+    }
+    model.planner.forward = lambda *args: targets[prediction_type]()
+    assert model._diffusion_loss(latents, latents[:, 0], skill, None) == 0
+    other = "sample" if prediction_type != "sample" else "epsilon"
+    model.planner.forward = lambda *args: targets[other]()
+    assert model._diffusion_loss(latents, latents[:, 0], skill, None) > 0
+
+
+def test_state_condition_trains_the_encoder_through_the_planner(text_encoder):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder))
+    model = policy.model
+    config = policy.config
+    states = model.encode_states(model.observations_from_batch(training_batch(config)))
+    latents = model.to_latent(states[:, config.n_obs_steps - 1 :])
+    skill = torch.randn(BATCH, config.hidden_dim)
+    model._diffusion_loss(latents.detach(), latents[:, 0], skill, None).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.planner.state_mlp.parameters())
+    assert sum(p.grad.abs().sum() for p in model.observation_encoder.parameters()) > 0
+    # Without the condition the planner has no state input but the inpainted first state.
+    unconditioned = SkillDiffuserPolicy(tiny_config(text_encoder, condition_on_current_state=False))
+    assert unconditioned.model.planner.state_mlp is None
 
 
 @pytest.mark.parametrize("scheduler", ["DDPM", "DDIM"])
@@ -223,32 +269,45 @@ def test_sampling_is_deterministic_under_a_seed(text_encoder, scheduler):
     assert not torch.equal(first, chunk(1))
 
 
-def test_planner_ema_copies_then_averages(policy):
+def test_planner_ema_copies_then_averages_every_trained_network(policy):
     model = policy.model
     start = policy.config.planner_ema_start_step
-    source = next(model.planner.parameters())
-    ema = next(model.ema_planner.parameters())
+    pairs = [
+        (next(getattr(model, name).parameters()), next(model.ema[name].parameters()))
+        for name in ("observation_encoder", "skill_predictor", "planner", "inverse_dynamics")
+    ]
     with torch.no_grad():
-        source.add_(1.0)
+        for source, _ in pairs:
+            source.add_(1.0)
     for _ in range(start - 1):
         policy.update()
-    torch.testing.assert_close(ema, source)  # before the start step: a plain copy
+    for source, ema in pairs:
+        torch.testing.assert_close(ema, source)  # before the start step: a plain copy
+    previous = [ema.clone() for _, ema in pairs]
     with torch.no_grad():
-        source.add_(1.0)
-    previous = ema.clone()
+        for source, _ in pairs:
+            source.add_(1.0)
     policy.update()
     decay = policy.config.planner_ema_decay
-    torch.testing.assert_close(ema, decay * previous + (1 - decay) * source)
+    for (source, ema), before in zip(pairs, previous, strict=True):
+        torch.testing.assert_close(ema, decay * before + (1 - decay) * source)
     assert int(model.planner_ema_step) == start
 
 
 def test_optim_groups_use_the_paper_learning_rates_and_cover_each_parameter_once(policy):
     groups = policy.get_optim_params()
     config = policy.config
-    assert [g["lr"] for g in groups] == [config.skill_predictor_lr, config.planner_lr, config.inverse_dynamics_lr]
+    # The planner's group takes the optimizer's own lr (preset to planner_lr): lerobot logs it.
+    assert "lr" not in groups[0] and policy.config.get_optimizer_preset().lr == config.planner_lr
+    assert [g["lr"] for g in groups[1:]] == [
+        config.observation_encoder_lr,
+        config.skill_predictor_lr,
+        config.inverse_dynamics_lr,
+    ]
     grouped = [id(p) for g in groups for p in g["params"]]
     trainable = [id(p) for p in policy.parameters() if p.requires_grad]
     assert len(grouped) == len(set(grouped)) and set(grouped) == set(trainable)
+    assert {id(p) for p in policy.model.planner.parameters()} == {id(p) for p in groups[0]["params"]}
 
 
 def test_save_load_round_trip_is_exact(policy, tmp_path):
@@ -322,6 +381,8 @@ def test_wrong_number_of_frames_is_a_clear_error(policy):
         ({"vision_backbone": "vit_b_16"}, "vision_backbone"),
         ({"pretrained_backbone_weights": "ResNet18_Weights.IMAGENET1K_V1"}, "torchvision backbone"),
         ({"condition_dropout": 1.0}, "condition_dropout"),
+        ({"prediction_type": "flow"}, "prediction_type"),
+        ({"codebook_dead_code_ratio": 1.0}, "codebook_dead_code_ratio"),
     ],
 )
 def test_config_rejects_inconsistent_values(text_encoder, overrides, message):

@@ -11,6 +11,7 @@ from tiny_setup import REPO_ID, populate_hub_cache, run_command
 QUICKSTART = str(Path(sys.executable).parent / "skilldiffuser-quickstart")
 LEROBOT_EVAL = str(Path(sys.executable).parent / "lerobot-eval")
 TASK = "reach-v3"
+POLICY_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "mt10_cpu.json"
 
 
 def test_quickstart_collects_trains_evaluates_and_reports(tmp_path, text_encoder):
@@ -21,13 +22,12 @@ def test_quickstart_collects_trains_evaluates_and_reports(tmp_path, text_encoder
             f"--output_dir={out}",
             f"--tasks={TASK}",
             "--episodes_per_task=2",
-            "--image_size=32",
+            f"--policy_config={POLICY_CONFIG}",
             "--episode_steps=100",
             "--workers=1",
             "--train_steps=2",
             "--batch_size=4",
             "--eval_episodes=1",
-            "--eval_denoising_steps=2",
             f"--text_encoder={text_encoder}",
         ],
         timeout=900,
@@ -65,6 +65,17 @@ def test_quickstart_collects_trains_evaluates_and_reports(tmp_path, text_encoder
         env={"HF_HOME": str(tmp_path / "hf")},
     )
     assert json.loads((eval_dir / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+
+
+def test_quickstart_without_its_training_config_is_a_clear_error(tmp_path):
+    completed = subprocess.run(
+        [QUICKSTART, f"--output_dir={tmp_path / 'qs'}", f"--policy_config={tmp_path / 'missing.json'}"],
+        capture_output=True,
+        text=True,
+    )
+    assert completed.returncode != 0
+    assert "no training config at" in completed.stderr and "Traceback" not in completed.stderr
+    assert not (tmp_path / "qs").exists()
 
 
 def test_quickstart_refuses_to_overwrite_without_the_flag(tmp_path):

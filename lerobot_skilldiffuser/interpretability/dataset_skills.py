@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.processor import PolicyProcessorPipeline
-from lerobot.utils.constants import OBS_PREFIX, OBS_STATE
+from lerobot.utils.constants import OBS_PREFIX
 from torch.utils.data import DataLoader, Subset
 
 from ..modeling_skilldiffuser import TASK, SkillDiffuserPolicy
@@ -89,7 +89,7 @@ def predict_dataset_skills(
     """The policy's skill at every planning point of every episode of `dataset`, in episode order."""
     policy.eval()
     observation_keys = [key for key in dataset.meta.features if key.startswith(OBS_PREFIX)]
-    needed = list(policy.config.image_features) + ([OBS_STATE] if policy.config.use_state else [])
+    needed = policy.config.observation_keys
     episodes: dict[int, EpisodeSkills] = {}
     for batch in planning_batches(dataset, policy.config.replan_every, batch_size, num_workers):
         # The preprocessor renames and normalizes as in training; histories are already batched.

@@ -1,0 +1,337 @@
+"""The learning benchmark: does SkillDiffuser learn MT10, and does it match lerobot's diffusion policy?
+
+    python benchmarks/bench_learning.py                          # iteration: 3 tasks, < 45 min, 2 CPU cores
+    python benchmarks/bench_learning.py --size=headline --seeds=[0,1]   # the ten MT10 tasks (hours)
+    python benchmarks/bench_learning.py --device=cuda --paper_size=true # on a GPU, paper-size SkillDiffuser
+
+Everything goes through the real console scripts, in this order, each timed:
+1. `skilldiffuser-convert mt10`: scripted-expert demos of the benchmark's tasks (the training set)
+   and a few more episodes from another seed (held out, for the offline plan quality);
+2. `lerobot-train --config_path=configs/mt10_cpu.json` (SkillDiffuser) and
+   `--config_path=configs/mt10_cpu_diffusion.json` (lerobot's diffusion policy, CPU-sized), on the
+   same data, with the same steps and batch size, once per seed;
+3. `lerobot-eval --env.type=mt10` on each last checkpoint, the same episode seeds for every policy;
+4. for SkillDiffuser, `skilldiffuser-skills` (codes used, skill-instruction purity, the pictures) and
+   the offline plan quality on the held-out episodes (`lerobot_skilldiffuser.diagnostics`);
+5. the time per action of `select_action` at batch 1 on `--threads` threads, amortized over the
+   replanning cycle, with the pre- and post-processors.
+
+It prints one table (success per task, mean and spread over seeds; training wall time; ms per
+action; plan quality; skill-task mutual information) and writes it with every number to
+`--output_dir/report.md` and `report.json`. Finished stages are reused when the script is run again
+on the same `--output_dir` (delete a stage's folder to redo it).
+"""
+
+import json
+import os
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import draccus
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ITERATION_TASKS = "reach-v3,drawer-open-v3,button-press-topdown-v3"
+HEADLINE_TASKS = "mt10"
+POLICY_CONFIGS = {
+    "skilldiffuser": REPO_ROOT / "configs" / "mt10_cpu.json",
+    "diffusion": REPO_ROOT / "configs" / "mt10_cpu_diffusion.json",
+}
+# The GPU run of the issue: SkillDiffuser at the paper's sizes (configs/mt10.json's model) on the
+# same data; lerobot's diffusion at its own defaults.
+PAPER_SIZE_CONFIGS = {
+    "skilldiffuser": REPO_ROOT / "configs" / "mt10.json",
+}
+HELD_OUT_SEED_OFFSET = 1  # the held-out episodes come from --collect_seed + 1
+EVAL_SEED = 100_000  # lerobot-eval's episode seeds, the same for every policy and training seed
+LOG_TAIL_LINES = 30
+
+
+@dataclass
+class LearningBenchmarkConfig:
+    # "iteration" (reach, drawer-open, button-press-topdown) or "headline" (the ten MT10 tasks).
+    size: str = "iteration"
+    # Comma list of MT10 tasks instead of the size's tasks.
+    tasks: str | None = None
+    # Training seeds; every policy is trained once per seed.
+    seeds: list[int] = field(default_factory=lambda: [0])
+    policies: list[str] = field(default_factory=lambda: ["skilldiffuser", "diffusion"])
+    output_dir: Path = Path("outputs/bench_learning")
+    # Scripted-expert episodes per task in the training set, and in the held-out set.
+    episodes_per_task: int = 30
+    held_out_episodes_per_task: int = 5
+    collect_seed: int = 123
+    # lerobot-eval episodes per task.
+    eval_episodes: int = 20
+    # "cpu" or "cuda".
+    device: str = "cpu"
+    # SkillDiffuser at the paper's sizes (configs/mt10.json) instead of configs/mt10_cpu.json.
+    paper_size: bool = False
+    # Extra lerobot-train flags for SkillDiffuser (an ablation), e.g. "--policy.prediction_type=epsilon".
+    skilldiffuser_train_args: str = ""
+    # Extra lerobot-train flags for lerobot's diffusion policy.
+    diffusion_train_args: str = ""
+    # Torch threads of every stage (OMP_NUM_THREADS), and of the time-per-action measurement.
+    threads: int = 2
+    workers: int = 2
+    # Chunks of the held-out set on which the plan quality is measured.
+    plan_quality_chunks: int = 512
+
+    def __post_init__(self):
+        if self.size not in ("iteration", "headline"):
+            raise ValueError(f"--size must be 'iteration' or 'headline'. Got {self.size!r}")
+        unknown = [p for p in self.policies if p not in POLICY_CONFIGS]
+        if unknown:
+            raise ValueError(f"unknown --policies {unknown}; choose from {sorted(POLICY_CONFIGS)}")
+
+    @property
+    def task_list(self) -> str:
+        return self.tasks or (ITERATION_TASKS if self.size == "iteration" else HEADLINE_TASKS)
+
+    def policy_config(self, policy: str) -> Path:
+        return PAPER_SIZE_CONFIGS.get(policy, POLICY_CONFIGS[policy]) if self.paper_size else POLICY_CONFIGS[policy]
+
+
+def run(argv: list[str], log_path: Path, threads: int) -> float:
+    """Run a console script, its output to `log_path`; returns its wall time in seconds."""
+    print(f"$ {shlex.join(argv)}", flush=True)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
+    env.setdefault("MUJOCO_GL", "egl")
+    start = time.perf_counter()
+    with open(log_path, "w") as log:
+        returncode = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO_ROOT).returncode
+    seconds = time.perf_counter() - start
+    if returncode != 0:
+        tail = log_path.read_text(errors="replace").splitlines()[-LOG_TAIL_LINES:]
+        sys.exit("\n".join(tail) + f"\nbench_learning: {argv[0]} failed (exit {returncode}); log: {log_path}")
+    print(f"  done in {seconds:.0f} s", flush=True)
+    return seconds
+
+
+def policy_image_size(config_path: Path) -> int:
+    return json.loads(config_path.read_text())["policy"]["image_size"]
+
+
+class Stages:
+    """The benchmark's stages; each records its wall time in `timings` and skips itself when done."""
+
+    def __init__(self, cfg: LearningBenchmarkConfig):
+        self.cfg = cfg
+        self.root = cfg.output_dir
+        (self.root / "logs").mkdir(parents=True, exist_ok=True)
+        self.timings_path = self.root / "timings.json"
+        self.timings: dict[str, float] = json.loads(self.timings_path.read_text()) if self.timings_path.exists() else {}
+        # The frame size of the data and the envs: SkillDiffuser's `policy.image_size`, as in the issue's
+        # protocol; lerobot's diffusion policy takes the frames as they come (and resizes them itself).
+        self.image_size = policy_image_size(cfg.policy_config("skilldiffuser"))
+
+    def _timed(self, name: str, argv: list[str], done: Path) -> None:
+        if done.exists() and name in self.timings:
+            print(f"[{name}] reusing {done}", flush=True)
+            return
+        print(f"[{name}]", flush=True)
+        self.timings[name] = run(argv, self.root / "logs" / f"{name}.log", self.cfg.threads)
+        self.timings_path.write_text(json.dumps(self.timings, indent=2))
+
+    def dataset(self, name: str) -> tuple[str, Path]:
+        return f"bench/{name}", self.root / "data" / name
+
+    def collect(self, name: str, episodes: int, seed: int) -> None:
+        repo_id, root = self.dataset(name)
+        self._timed(
+            f"collect_{name}",
+            [
+                str(BIN / "skilldiffuser-convert"), "mt10", f"--repo_id={repo_id}", f"--root={root}",
+                f"--tasks={self.cfg.task_list.replace(HEADLINE_TASKS, 'all')}",
+                f"--episodes_per_task={episodes}", f"--image_size={self.image_size}",
+                f"--workers={self.cfg.workers}", f"--seed={seed}", "--overwrite=true",
+            ],
+            root / "meta" / "info.json",
+        )
+
+    def run_dir(self, policy: str, seed: int) -> Path:
+        return self.root / "runs" / f"{policy}_seed{seed}"
+
+    def checkpoint(self, policy: str, seed: int) -> Path:
+        return self.run_dir(policy, seed) / "train" / "checkpoints" / "last" / "pretrained_model"
+
+    def train(self, policy: str, seed: int) -> None:
+        repo_id, root = self.dataset("train")
+        output_dir = self.run_dir(policy, seed) / "train"
+        if output_dir.exists() and not self.checkpoint(policy, seed).exists():
+            raise SystemExit(f"bench_learning: {output_dir} holds an unfinished run; delete it to retrain")
+        self._timed(
+            f"train_{policy}_seed{seed}",
+            [
+                str(BIN / "lerobot-train"), f"--config_path={self.cfg.policy_config(policy)}",
+                f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--output_dir={output_dir}",
+                f"--seed={seed}", f"--policy.device={self.cfg.device}",
+                *shlex.split(getattr(self.cfg, f"{policy}_train_args")),
+            ],
+            self.checkpoint(policy, seed),
+        )
+
+    def evaluate(self, policy: str, seed: int) -> None:
+        output_dir = self.run_dir(policy, seed) / "eval"
+        self._timed(
+            f"eval_{policy}_seed{seed}",
+            [
+                str(BIN / "lerobot-eval"), f"--policy.path={self.checkpoint(policy, seed)}",
+                "--env.type=mt10", f"--env.task={self.cfg.task_list}", f"--env.image_size={self.image_size}",
+                f"--eval.n_episodes={self.cfg.eval_episodes}", "--eval.batch_size=1",
+                f"--policy.device={self.cfg.device}", f"--seed={EVAL_SEED}", f"--output_dir={output_dir}",
+            ],
+            output_dir / "eval_info.json",
+        )
+
+    def skills(self, seed: int) -> None:
+        repo_id, root = self.dataset("train")
+        output_dir = self.run_dir("skilldiffuser", seed) / "skills"
+        self._timed(
+            f"skills_skilldiffuser_seed{seed}",
+            [
+                str(BIN / "skilldiffuser-skills"), f"--policy.path={self.checkpoint('skilldiffuser', seed)}",
+                f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--output_dir={output_dir}",
+                f"--policy.device={self.cfg.device}", "--overwrite=true",
+            ],
+            output_dir / "skills.json",
+        )
+
+
+def load_policy(checkpoint: Path, device: str):
+    """A trained policy and its processors, as lerobot-eval loads them."""
+    import lerobot_policy_skilldiffuser  # noqa: F401  (registers the skilldiffuser type)
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    config.device = device
+    policy = get_policy_class(config.type).from_pretrained(checkpoint, config=config).eval()
+    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(checkpoint))
+    return policy, preprocessor, postprocessor
+
+
+def ms_per_action(
+    checkpoint: Path, repo_id: str, root: Path, device: str, threads: int, cycles: int = 5
+) -> float:
+    """Mean wall time of `select_action` (batch 1, processors included) over `cycles` replanning cycles.
+
+    Observations are consecutive frames of a dataset, fed one step at a time as an env would.
+    """
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    torch.set_num_threads(threads)
+    policy, preprocessor, postprocessor = load_policy(checkpoint, device)
+    dataset = LeRobotDataset(repo_id, root=root)
+    cycle = getattr(policy.config, "replan_every", None) or policy.config.n_action_steps
+    steps = cycles * cycle
+    frames = [dataset[i] for i in range(steps + cycle)]
+
+    def observation(frame: dict) -> dict:
+        batch = {key: value[None] for key, value in frame.items() if key.startswith("observation.")}
+        return {**batch, "task": [frame["task"]]}
+
+    with torch.inference_mode():
+        policy.reset()
+        for frame in frames[:cycle]:  # warm-up: text features, first plan
+            postprocessor(policy.select_action(preprocessor(observation(frame))))
+        start = time.perf_counter()
+        for frame in frames[cycle:]:
+            postprocessor(policy.select_action(preprocessor(observation(frame))))
+        return 1000 * (time.perf_counter() - start) / steps
+
+
+def plan_quality_on(checkpoint: Path, repo_id: str, root: Path, device: str, chunks: int) -> dict:
+    from lerobot_skilldiffuser.diagnostics import dataset_plan_quality
+
+    policy, preprocessor, _ = load_policy(checkpoint, device)
+    return asdict(dataset_plan_quality(policy, preprocessor, repo_id, root, num_chunks=chunks))
+
+
+def success_per_task(eval_info: Path) -> dict[str, float]:
+    info = json.loads(eval_info.read_text())
+    return {group: values["pc_success"] for group, values in info["per_group"].items()}
+
+
+def mean_and_spread(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.1f}"
+    return f"{statistics.mean(values):.1f} ± {statistics.stdev(values):.1f}"
+
+
+def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
+    tasks = list(success_per_task(stages.run_dir(cfg.policies[0], cfg.seeds[0]) / "eval" / "eval_info.json"))
+    header = ["policy", *tasks, "mean", "train s", "ms/action", "plan quality", "skill MI (nats)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for policy in cfg.policies:
+        per_seed = [success_per_task(stages.run_dir(policy, s) / "eval" / "eval_info.json") for s in cfg.seeds]
+        means = [statistics.mean(r[t] for t in tasks) for r in per_seed]
+        train_s = [stages.timings[f"train_{policy}_seed{s}"] for s in cfg.seeds]
+        ms = [measured[policy][s]["ms_per_action"] for s in cfg.seeds]
+        quality = [measured[policy][s].get("plan_quality") for s in cfg.seeds]
+        mi = [measured[policy][s].get("skill_task_mutual_information") for s in cfg.seeds]
+        row = [
+            policy,
+            *(mean_and_spread([r[t] for r in per_seed]) for t in tasks),
+            mean_and_spread(means),
+            mean_and_spread(train_s),
+            mean_and_spread(ms),
+            mean_and_spread(quality) if None not in quality else "-",
+            mean_and_spread(mi) if None not in mi else "-",
+        ]
+        lines.append("| " + " | ".join(row) + " |")
+    episodes = cfg.eval_episodes * len(cfg.seeds)
+    lines.append("")
+    lines.append(
+        f"Success in % ({cfg.eval_episodes} episodes per task and seed, seeds {cfg.seeds}: {episodes} episodes per "
+        f"task and policy; mean ± standard deviation over seeds). Training data: {cfg.episodes_per_task} "
+        f"scripted-expert episodes per task at {stages.image_size} px. Device: {cfg.device}, {cfg.threads} threads."
+    )
+    return "\n".join(lines)
+
+
+@draccus.wrap()
+def main(cfg: LearningBenchmarkConfig) -> None:
+    start = time.perf_counter()
+    stages = Stages(cfg)
+    stages.collect("train", cfg.episodes_per_task, cfg.collect_seed)
+    stages.collect("held_out", cfg.held_out_episodes_per_task, cfg.collect_seed + HELD_OUT_SEED_OFFSET)
+    measured: dict[str, dict[int, dict]] = {}
+    held_out = stages.dataset("held_out")
+    for seed in cfg.seeds:
+        for policy in cfg.policies:
+            stages.train(policy, seed)
+            stages.evaluate(policy, seed)
+            checkpoint = stages.checkpoint(policy, seed)
+            numbers = {"ms_per_action": ms_per_action(checkpoint, *held_out, cfg.device, cfg.threads)}
+            if policy == "skilldiffuser":
+                stages.skills(seed)
+                quality = plan_quality_on(checkpoint, *held_out, cfg.device, cfg.plan_quality_chunks)
+                skills = json.loads((stages.run_dir(policy, seed) / "skills" / "skills.json").read_text())
+                numbers.update(
+                    plan_quality=quality["plan"],
+                    first_action_quality=quality["first_action"],
+                    inverse_dynamics_quality=quality["inverse_dynamics"],
+                    skill_task_mutual_information=quality["skill_task_mutual_information"],
+                    dataset_codes_used=skills["codebook_usage"]["codes_used"],
+                    dataset_skill_purity=skills["skill_instruction_purity"],
+                )
+            measured.setdefault(policy, {})[seed] = numbers
+    table = report(cfg, stages, measured)
+    total = time.perf_counter() - start
+    summary = f"{table}\n\nStage wall times (s): {json.dumps(stages.timings)}\nThis run: {total:.0f} s."
+    (cfg.output_dir / "report.md").write_text(summary + "\n")
+    (cfg.output_dir / "report.json").write_text(
+        json.dumps({"config": draccus.encode(cfg), "timings": stages.timings, "measured": measured}, indent=2)
+    )
+    print("\n" + summary)
+
+
+if __name__ == "__main__":
+    main()

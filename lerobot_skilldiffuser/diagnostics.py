@@ -1,0 +1,150 @@
+"""Offline measures of whether a SkillDiffuser learned: plan quality and skill informativeness.
+
+- **Plan quality**: the mean squared error of the actions decoded from sampled plans against the
+  dataset's actions, divided by the error of always predicting the mean action of the same chunks
+  (normalized actions). 1 means the plans carry no information about the action; 0 is perfect.
+  The same ratio for actions decoded from the true next latents gives the floor a plan can reach.
+- **Skill informativeness**: the mutual information (nats) between the skill chosen in eval mode
+  and the instruction. 0 means the skill says nothing about the task.
+
+`SkillDiffuserModel.compute_loss` logs both on a slice of the training batch every
+`plan_quality_every` steps; `dataset_plan_quality` measures them on any LeRobotDataset.
+"""
+
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+
+import torch
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.processor import PolicyProcessorPipeline
+from lerobot.utils.constants import ACTION
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, Subset
+
+from .interpretability.statistics import skill_instruction_purity
+
+
+@dataclass
+class PlanQuality:
+    # MSE of the planned actions / MSE of the mean action, over every action of every plan.
+    plan: float
+    # The same for the first action of each plan, the one a rollout executes first.
+    first_action: float
+    # The same for actions decoded by the inverse dynamics from the true latent states.
+    inverse_dynamics: float
+    # Mutual information (nats) between the eval-mode skill and the instruction.
+    skill_task_mutual_information: float
+    # Distinct skills chosen.
+    skills_used: int
+    chunks: int
+
+    def as_log(self, prefix: str = "") -> dict[str, float]:
+        return {f"{prefix}{key}": float(value) for key, value in asdict(self).items()}
+
+
+@contextmanager
+def evaluation_mode(module: nn.Module):
+    """Run `module` in eval mode (no dropout, codebook read-only), then restore its mode."""
+    was_training = module.training
+    module.eval()
+    try:
+        yield module
+    finally:
+        module.train(was_training)
+
+
+@dataclass
+class _PlanOutputs:
+    planned: Tensor  # (B, H - 1, A) actions decoded from sampled plans
+    decoded: Tensor  # (B, H - 1, A) actions decoded from the true latent states
+    target: Tensor  # (B, H - 1, A) dataset actions
+    valid: Tensor  # (B, H - 1) 1.0 where the action is not padding
+    skills: list[int]
+    tasks: list[str]
+
+
+@torch.no_grad()
+def _plan_outputs(model: nn.Module, batch: dict, generator: torch.Generator | None) -> _PlanOutputs:
+    config = model.config
+    with evaluation_mode(model):
+        observations = model.observations_from_batch(batch)
+        history = {key: frames[:, : config.n_obs_steps] for key, frames in observations.items()}
+        planned, skills = model.plan(history, list(batch["task"]), generator=generator)
+        states = model.encode_states(observations, ema=True)[:, config.n_obs_steps - 1 :]  # (B, H, hidden)
+        decoded = model.decode_actions(model.to_latent(states), ema=True)
+    target = batch[ACTION]
+    is_pad = batch.get(f"{ACTION}_is_pad")
+    valid = torch.ones(target.shape[:2], device=target.device) if is_pad is None else (~is_pad).float()
+    return _PlanOutputs(planned, decoded, target, valid, skills.tolist(), list(batch["task"]))
+
+
+def _error_ratio(prediction: Tensor, target: Tensor, valid: Tensor, baseline: Tensor) -> float:
+    """Squared error of `prediction` over that of `baseline`, summed over the valid steps (B, T)."""
+    error = ((prediction - target) ** 2).mean(dim=-1)  # (B, T)
+    reference = ((baseline - target) ** 2).mean(dim=-1)
+    return float((error * valid).sum() / (reference * valid).sum().clamp_min(torch.finfo(error.dtype).tiny))
+
+
+def _quality(out: _PlanOutputs) -> PlanQuality:
+    mean_action = (out.target * out.valid[..., None]).sum(dim=(0, 1)) / out.valid.sum().clamp_min(1.0)  # (A,)
+    purity = skill_instruction_purity(out.skills, out.tasks)
+    return PlanQuality(
+        plan=_error_ratio(out.planned, out.target, out.valid, mean_action),
+        first_action=_error_ratio(out.planned[:, :1], out.target[:, :1], out.valid[:, :1], mean_action),
+        inverse_dynamics=_error_ratio(out.decoded, out.target, out.valid, mean_action),
+        skill_task_mutual_information=purity.mutual_information,
+        skills_used=len(set(out.skills)),
+        chunks=len(out.skills),
+    )
+
+
+def plan_quality(model: nn.Module, batch: dict, generator: torch.Generator | None = None) -> PlanQuality:
+    """Plan quality of `model` (a SkillDiffuserModel, planning with its EMA networks) on one batch.
+
+    Args:
+        batch: preprocessed, in the format `compute_loss` takes: frames (B, n_obs_steps + H - 1, ...),
+            `action` (B, H - 1, action_dim), optional `action_is_pad`, `task`.
+        generator: makes the sampled plans reproducible without touching the global RNG.
+    """
+    return _quality(_plan_outputs(model, batch, generator))
+
+
+def dataset_plan_quality(
+    policy: nn.Module,
+    preprocessor: PolicyProcessorPipeline,
+    repo_id: str,
+    root: str | None,
+    num_chunks: int = 512,
+    batch_size: int = 64,
+    seed: int = 0,
+) -> PlanQuality:
+    """Plan quality of a SkillDiffuserPolicy on `num_chunks` random chunks of a LeRobotDataset.
+
+    Chunks are loaded as lerobot-train loads them (the policy's delta indices, whole plans only)
+    and normalized by the policy's own preprocessor.
+    """
+    config = policy.config
+    meta = LeRobotDataset(repo_id, root=root).meta
+    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(config, meta))
+    # Frames with a whole plan after them, as lerobot-train samples them (drop_n_last_frames).
+    frame_index = torch.stack(list(dataset.hf_dataset["frame_index"]))
+    episode_index = torch.stack(list(dataset.hf_dataset["episode_index"]))
+    lengths = torch.as_tensor(meta.episodes["length"])[episode_index]
+    candidates = torch.nonzero(frame_index < lengths - config.drop_n_last_frames).flatten()
+    generator = torch.Generator().manual_seed(seed)
+    chosen = candidates[torch.randperm(len(candidates), generator=generator)[:num_chunks]].tolist()
+    outputs = [
+        _plan_outputs(policy.model, preprocessor(batch), generator)
+        for batch in DataLoader(Subset(dataset, chosen), batch_size=batch_size, shuffle=False)
+    ]
+    return _quality(
+        _PlanOutputs(
+            planned=torch.cat([o.planned for o in outputs]),
+            decoded=torch.cat([o.decoded for o in outputs]),
+            target=torch.cat([o.target for o in outputs]),
+            valid=torch.cat([o.valid for o in outputs]),
+            skills=[s for o in outputs for s in o.skills],
+            tasks=[t for o in outputs for t in o.tasks],
+        )
+    )
