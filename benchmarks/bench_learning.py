@@ -11,6 +11,7 @@ Everything goes through the real console scripts, in this order, each timed:
    `--config_path=configs/mt10_cpu_diffusion.json` (lerobot's diffusion policy, CPU-sized), on the
    same data, with the same steps and batch size, once per seed;
 3. `lerobot-eval --env.type=mt10` on each last checkpoint, the same episode seeds for every policy;
+   with `--jobs=N`, stages 2 and 3 of different policies and seeds run side by side;
 4. for SkillDiffuser, `skilldiffuser-skills` (codes used, skill-instruction purity, the pictures) and
    the offline plan quality on the held-out episodes (`lerobot_skilldiffuser.diagnostics`);
 5. the time per action of `select_action` at batch 1 on `--threads` threads, amortized over the
@@ -28,7 +29,9 @@ import shlex
 import statistics
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -76,8 +79,14 @@ class LearningBenchmarkConfig:
     skilldiffuser_train_args: str = ""
     # Extra lerobot-train flags for lerobot's diffusion policy.
     diffusion_train_args: str = ""
-    # Torch threads of every stage (OMP_NUM_THREADS), and of the time-per-action measurement.
-    threads: int = 2
+    # Training-and-evaluation runs (one per policy and seed) that go side by side. Above 1 the
+    # training wall times in the table are shared ones. On 2 cores one run already keeps both
+    # busy (the training process and lerobot's data-loading worker), so 2 jobs save only the
+    # evaluations' idle core.
+    jobs: int = 1
+    # Torch threads (OMP_NUM_THREADS) of every stage and of the time-per-action measurement.
+    threads: int = 1
+    # Collection workers.
     workers: int = 2
     # Chunks of the held-out set on which the plan quality is measured.
     plan_quality_chunks: int = 512
@@ -88,6 +97,8 @@ class LearningBenchmarkConfig:
         unknown = [p for p in self.policies if p not in POLICY_CONFIGS]
         if unknown:
             raise ValueError(f"unknown --policies {unknown}; choose from {sorted(POLICY_CONFIGS)}")
+        if self.jobs < 1 or self.threads < 1:
+            raise ValueError(f"--jobs and --threads must be at least 1. Got {self.jobs=} and {self.threads=}")
 
     @property
     def task_list(self) -> str:
@@ -109,7 +120,7 @@ def run(argv: list[str], log_path: Path, threads: int) -> float:
     if returncode != 0:
         tail = log_path.read_text(errors="replace").splitlines()[-LOG_TAIL_LINES:]
         sys.exit("\n".join(tail) + f"\nbench_learning: {argv[0]} failed (exit {returncode}); log: {log_path}")
-    print(f"  done in {seconds:.0f} s", flush=True)
+    print(f"  {Path(argv[0]).name} done in {seconds:.0f} s ({log_path.stem})", flush=True)
     return seconds
 
 
@@ -126,6 +137,7 @@ class Stages:
         (self.root / "logs").mkdir(parents=True, exist_ok=True)
         self.timings_path = self.root / "timings.json"
         self.timings: dict[str, float] = json.loads(self.timings_path.read_text()) if self.timings_path.exists() else {}
+        self.timings_lock = threading.Lock()  # stages of different runs finish in worker threads
         # The frame size of the data and the envs: SkillDiffuser's `policy.image_size`, as in the issue's
         # protocol; lerobot's diffusion policy takes the frames as they come (and resizes them itself).
         self.image_size = policy_image_size(cfg.policy_config("skilldiffuser"))
@@ -135,8 +147,10 @@ class Stages:
             print(f"[{name}] reusing {done}", flush=True)
             return
         print(f"[{name}]", flush=True)
-        self.timings[name] = run(argv, self.root / "logs" / f"{name}.log", self.cfg.threads)
-        self.timings_path.write_text(json.dumps(self.timings, indent=2))
+        seconds = run(argv, self.root / "logs" / f"{name}.log", self.cfg.threads)
+        with self.timings_lock:
+            self.timings[name] = seconds
+            self.timings_path.write_text(json.dumps(self.timings, indent=2))
 
     def dataset(self, name: str) -> tuple[str, Path]:
         return f"bench/{name}", self.root / "data" / name
@@ -259,10 +273,10 @@ def success_per_task(eval_info: Path) -> dict[str, float]:
     return {group: values["pc_success"] for group, values in info["per_group"].items()}
 
 
-def mean_and_spread(values: list[float]) -> str:
+def mean_and_spread(values: list[float], digits: int = 1) -> str:
     if len(values) == 1:
-        return f"{values[0]:.1f}"
-    return f"{statistics.mean(values):.1f} ± {statistics.stdev(values):.1f}"
+        return f"{values[0]:.{digits}f}"
+    return f"{statistics.mean(values):.{digits}f} ± {statistics.stdev(values):.{digits}f}"
 
 
 def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
@@ -280,10 +294,10 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
             policy,
             *(mean_and_spread([r[t] for r in per_seed]) for t in tasks),
             mean_and_spread(means),
-            mean_and_spread(train_s),
+            mean_and_spread(train_s, digits=0),
             mean_and_spread(ms),
-            mean_and_spread(quality) if None not in quality else "-",
-            mean_and_spread(mi) if None not in mi else "-",
+            mean_and_spread(quality, digits=3) if None not in quality else "-",
+            mean_and_spread(mi, digits=2) if None not in mi else "-",
         ]
         lines.append("| " + " | ".join(row) + " |")
     episodes = cfg.eval_episodes * len(cfg.seeds)
@@ -302,27 +316,34 @@ def main(cfg: LearningBenchmarkConfig) -> None:
     stages = Stages(cfg)
     stages.collect("train", cfg.episodes_per_task, cfg.collect_seed)
     stages.collect("held_out", cfg.held_out_episodes_per_task, cfg.collect_seed + HELD_OUT_SEED_OFFSET)
+    runs = [(policy, seed) for seed in cfg.seeds for policy in cfg.policies]
+
+    def train_and_evaluate(policy: str, seed: int) -> None:
+        stages.train(policy, seed)
+        stages.evaluate(policy, seed)
+
+    with ThreadPoolExecutor(max_workers=cfg.jobs) as pool:
+        for future in [pool.submit(train_and_evaluate, *run_) for run_ in runs]:
+            future.result()  # re-raises the SystemExit of a failed stage
+    # The measurements on the trained checkpoints run alone, so that the timings are not shared.
     measured: dict[str, dict[int, dict]] = {}
     held_out = stages.dataset("held_out")
-    for seed in cfg.seeds:
-        for policy in cfg.policies:
-            stages.train(policy, seed)
-            stages.evaluate(policy, seed)
-            checkpoint = stages.checkpoint(policy, seed)
-            numbers = {"ms_per_action": ms_per_action(checkpoint, *held_out, cfg.device, cfg.threads)}
-            if policy == "skilldiffuser":
-                stages.skills(seed)
-                quality = plan_quality_on(checkpoint, *held_out, cfg.device, cfg.plan_quality_chunks)
-                skills = json.loads((stages.run_dir(policy, seed) / "skills" / "skills.json").read_text())
-                numbers.update(
-                    plan_quality=quality["plan"],
-                    first_action_quality=quality["first_action"],
-                    inverse_dynamics_quality=quality["inverse_dynamics"],
-                    skill_task_mutual_information=quality["skill_task_mutual_information"],
-                    dataset_codes_used=skills["codebook_usage"]["codes_used"],
-                    dataset_skill_purity=skills["skill_instruction_purity"],
-                )
-            measured.setdefault(policy, {})[seed] = numbers
+    for policy, seed in runs:
+        checkpoint = stages.checkpoint(policy, seed)
+        numbers = {"ms_per_action": ms_per_action(checkpoint, *held_out, cfg.device, cfg.threads)}
+        if policy == "skilldiffuser":
+            stages.skills(seed)
+            quality = plan_quality_on(checkpoint, *held_out, cfg.device, cfg.plan_quality_chunks)
+            skills = json.loads((stages.run_dir(policy, seed) / "skills" / "skills.json").read_text())
+            numbers.update(
+                plan_quality=quality["plan"],
+                first_action_quality=quality["first_action"],
+                inverse_dynamics_quality=quality["inverse_dynamics"],
+                skill_task_mutual_information=quality["skill_task_mutual_information"],
+                dataset_codes_used=skills["codebook_usage"]["codes_used"],
+                dataset_skill_purity=skills["skill_instruction_purity"],
+            )
+        measured.setdefault(policy, {})[seed] = numbers
     table = report(cfg, stages, measured)
     total = time.perf_counter() - start
     summary = f"{table}\n\nStage wall times (s): {json.dumps(stages.timings)}\nThis run: {total:.0f} s."

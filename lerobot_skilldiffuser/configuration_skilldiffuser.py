@@ -97,7 +97,9 @@ class SkillDiffuserConfig(PreTrainedConfig):
         diffusion_loss_weight: lambda in commitment + lambda * diffusion + inverse dynamics.
         plan_quality_every / plan_quality_batch_size: Every this many training steps (0: never),
             sample plans for the first chunks of the batch and log the plan quality, the first
-            action's plan quality and the skill-task mutual information (see `diagnostics`).
+            action's plan quality and the skill-task mutual information (see `diagnostics`). Keep it
+            a multiple of lerobot-train's `--log_freq`: its log prints 0 for these keys in the
+            windows without a probe.
         planner_lr / observation_encoder_lr / skill_predictor_lr / inverse_dynamics_lr: Learning
             rates of the four parameter groups (Adam). The planner's is the optimizer's own
             (`--optimizer.lr`); in the paper's code the encoder sat in the skill predictor's group.
@@ -163,7 +165,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     num_inference_steps: int | None = None
     prediction_type: str = "sample"
 
-    # EMA copy of the planner.
+    # EMA copy of the trained networks, which plans.
     planner_ema_decay: float = 0.995
     planner_ema_update_every: int = 10
     planner_ema_start_step: int = 2000

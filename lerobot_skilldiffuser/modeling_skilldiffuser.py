@@ -42,7 +42,7 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
     """SkillDiffuser as a lerobot policy.
 
     Rollouts: every `replan_every` steps the policy picks a skill from the instruction and the
-    observation history, samples a latent plan with the EMA planner and queues the inverse-dynamics
+    observation history, samples a latent plan with the EMA networks and queues the inverse-dynamics
     actions of that plan. `current_skill` holds the skill index (B,) of the plan being executed.
     """
 
@@ -251,8 +251,10 @@ class SkillDiffuserModel(nn.Module):
             "inverse_dynamics_loss": inverse_dynamics_loss.item(),
             **self.codebook.usage(indices),
         }
+        # `planner_ema_step` counts the optimizer steps before this one: probing on the last step of
+        # each `plan_quality_every` lands the numbers in lerobot-train's log of that step.
         step = int(self.planner_ema_step)
-        if config.plan_quality_every > 0 and step > 0 and step % config.plan_quality_every == 0:
+        if config.plan_quality_every > 0 and step > 0 and (step + 1) % config.plan_quality_every == 0:
             info.update(self._plan_quality_probe(batch, seed=step))
         return loss, info
 
@@ -321,11 +323,11 @@ class SkillDiffuserModel(nn.Module):
         batch_size = noisy_plan.shape[0]
         keep = torch.cat([torch.ones(batch_size), torch.zeros(batch_size)]).to(noisy_plan.device)
         current_state = noisy_plan[:, 0].repeat(2, 1)
-        eps = self.ema["planner"](
+        predictions = self.ema["planner"](
             noisy_plan.repeat(2, 1, 1), timestep.repeat(2), skill.repeat(2, 1), keep, current_state
         )
-        eps_conditional, eps_unconditional = eps.chunk(2)
-        return eps_unconditional + self.config.guidance_weight * (eps_conditional - eps_unconditional)
+        conditional, unconditional = predictions.chunk(2)
+        return unconditional + self.config.guidance_weight * (conditional - unconditional)
 
     def sample_plan(
         self,

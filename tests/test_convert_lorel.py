@@ -441,6 +441,9 @@ def _start_conversion(tmp_path: Path, files: LorelFiles, root: Path) -> tuple[su
         [sys.executable, "-m", "dataset_conversion.cli", *lorel_args(files, root)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
+        # A shell starts background jobs with SIGINT ignored, and children inherit that; Python
+        # then never raises KeyboardInterrupt. Give the CLI the default, as in a terminal.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.monotonic() + 120
     written: list[Path] = []

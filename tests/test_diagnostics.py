@@ -55,12 +55,12 @@ def test_untrained_policy_plans_no_better_than_the_mean_action(policy):
 
 def test_training_probe_is_logged_and_leaves_training_unchanged(text_encoder):
     losses = []
-    for every in (0, 1):
+    for every in (0, 2):
         torch.manual_seed(0)
         policy = SkillDiffuserPolicy(tiny_config(text_encoder, plan_quality_every=every))
         policy.train()
         infos = []
-        for _ in range(3):
+        for _ in range(4):
             # lerobot's batches also carry entries the policy does not read, not all of them tensors.
             batch = {**training_batch(policy.config), "index": torch.arange(BATCH), "complementary": 0.5}
             loss, info = policy.forward(batch)
@@ -69,7 +69,7 @@ def test_training_probe_is_logged_and_leaves_training_unchanged(text_encoder):
             infos.append(info)
         losses.append(loss.item())
         probed = [{"plan_quality", "first_action_quality", "skill_task_mi"} <= set(info) for info in infos]
-        # Never at step 0 (an untrained codebook); then every `plan_quality_every` steps.
-        assert probed == ([False, True, True] if every else [False, False, False])
+        # On the last step of every `plan_quality_every`, the step lerobot-train logs.
+        assert probed == ([False, True, False, True] if every else [False] * 4)
     # The probe draws from its own generator and runs in eval mode: the training run is unchanged.
     assert losses[0] == losses[1]
