@@ -1,6 +1,6 @@
 """The whole pipeline on a small built-in default, offline, on a CPU: collect, train, evaluate, report.
 
-    skilldiffuser-quickstart                          # about 15 minutes on a 2-core CPU
+    skilldiffuser-quickstart                          # sized for about 15 minutes on 2 CPU cores
     skilldiffuser-quickstart --output_dir=outputs/qs --train_steps=2000 --overwrite=true
 
 It runs the real console scripts, one after the other, and prints each command:
@@ -45,8 +45,9 @@ class QuickstartConfig:
     # The lerobot-train config (relative paths are taken from the current directory: run it from
     # the repository root, as `make quickstart` does).
     policy_config: Path = DEFAULT_POLICY_CONFIG
-    # Training steps (None: the config's 2000). 900 fit the quickstart's 15 minutes on 2 cores
-    # (about 0.7 s a step).
+    # Training steps (None: the config's 2000). 900 steps are about 11 minutes of training at the
+    # 0.7 s a step measured on 2 idle cores, sized for a 15-minute run (the whole run, measured with
+    # the CPU shared: 24 minutes).
     train_steps: int | None = 900
     # Batch size (default: the config's).
     batch_size: int | None = None
