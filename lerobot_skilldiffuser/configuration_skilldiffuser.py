@@ -203,6 +203,8 @@ class SkillDiffuserConfig(PreTrainedConfig):
                 "A plan of `horizon` latent states yields `horizon - 1` actions, so `replan_every` must be "
                 f"in [1, horizon - 1]. Got {self.replan_every=} and {self.horizon=}"
             )
+        if not self.unet_dim_mults or min(self.unet_dim_mults) < 1:
+            raise ValueError(f"`unet_dim_mults` must be one or more positive integers. Got {self.unet_dim_mults=}")
         downsampling_factor = 2 ** (len(self.unet_dim_mults) - 1)
         if self.horizon % downsampling_factor != 0:
             raise ValueError(

@@ -69,8 +69,8 @@ class TemporalUnet(nn.Module):
                     [block(c_out * 2, c_in), block(c_in, c_in), nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)]
                 )
             )
-        self.final = nn.Sequential(
-            DiffusionConv1dBlock(dim, dim, kernel, groups), nn.Conv1d(dim, config.hidden_dim, 1)
+        self.final = nn.Sequential(  # the up path ends at the first level's channels
+            DiffusionConv1dBlock(channels[1], dim, kernel, groups), nn.Conv1d(dim, config.hidden_dim, 1)
         )
 
     def forward(self, x: Tensor, timestep: Tensor, skill_embed: Tensor, state_embed: Tensor | None = None) -> Tensor:

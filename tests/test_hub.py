@@ -2,6 +2,7 @@
 by repo id from a Hugging Face cache with HF_HUB_OFFLINE=1."""
 
 import json
+import re
 import sys
 import textwrap
 from pathlib import Path
@@ -96,8 +97,12 @@ def test_model_card_names_paper_dataset_command_codebook_and_tags(pushed):
     assert "`local/tiny` (4 episodes, 40 frames at 10 fps)" in card
     assert "lerobot-train --policy.type=skilldiffuser --policy.push_to_hub=true" in card
     assert f"--policy.repo_id={REPO_ID}" in card
-    assert "of 4 skills hold at least 1.0% of the" in card
-    assert card.count("| ") >= 4  # the per-skill share table
+    codes_used = re.search(r"(\d+) of 4 skills hold at least 1\.0% of the", card)
+    assert codes_used is not None
+    shares = [(int(skill), float(share)) for skill, share in re.findall(r"^\| (\d+) \| ([\d.]+)% \|$", card, re.M)]
+    assert [skill for skill, _ in shares] == [0, 1, 2, 3]
+    assert sum(share for _, share in shares) == pytest.approx(100.0, abs=0.3)  # rounded to 0.1% each
+    assert int(codes_used.group(1)) == sum(share >= 1.0 for _, share in shares)
     assert "Not evaluated yet" in card
     header = card.split("---")[1]
     for tag in ("robotics", "lerobot", "skilldiffuser", "tiny"):

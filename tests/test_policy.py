@@ -9,7 +9,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
-from lerobot_skilldiffuser.vision import LorelConvEncoder
+from lerobot_skilldiffuser.vision import LorelConvEncoder, ResNetEncoder
 from tiny_setup import ACTION_DIM, IMAGE_KEY, IMAGE_SHAPE, STATE_DIM, TASKS, tiny_config
 
 BATCH = 4
@@ -64,10 +64,11 @@ def test_backward_reaches_every_learned_parameter(text_encoder):
     policy.forward(training_batch(policy.config))  # initialises the codebook by k-means
     loss, _ = policy.forward(training_batch(policy.config))
     loss.backward()
+    names = {id(param): name for name, param in policy.named_parameters()}
     for group in policy.get_optim_params():
         for param in group["params"]:
-            assert param.grad is not None
-        assert sum(param.grad.abs().sum() for param in group["params"]) > 0
+            assert param.grad is not None, names[id(param)]
+            assert param.grad.abs().max() > 0, names[id(param)]
     for name, param in policy.model.ema.named_parameters():
         assert param.grad is None, name
 
@@ -252,6 +253,54 @@ def test_state_condition_trains_the_encoder_through_the_planner(text_encoder):
     assert unconditioned.model.planner.state_mlp is None
 
 
+def test_padded_steps_do_not_enter_the_losses(policy):
+    config = policy.config
+    batch = training_batch(config)
+    batch["action_is_pad"][:, -1] = True
+    batch[f"{IMAGE_KEY}_is_pad"] = torch.zeros(BATCH, config.n_obs_steps + config.horizon - 1, dtype=torch.bool)
+    batch[f"{IMAGE_KEY}_is_pad"][:, -1] = True  # the plan's last state
+    planner_outputs = []
+    policy.model.planner.register_forward_hook(lambda module, args, output: planner_outputs.append(output))
+    policy.train()
+    loss, info = policy.forward(batch)
+    planner_outputs[-1].retain_grad()
+    loss.backward()
+    gradient = planner_outputs[-1].grad.abs().sum(dim=(0, 2))  # (H,)
+    assert gradient[0] == 0  # the inpainted current state is given, not predicted
+    assert gradient[-1] == 0  # the padded state
+    assert (gradient[1:-1] > 0).all()
+
+    policy.eval()  # no codebook update, so that the two losses see the same model
+    _, before = policy.forward(batch)
+    batch["action"][:, -1] += 10.0
+    _, after = policy.forward(batch)
+    assert after["inverse_dynamics_loss"] == pytest.approx(before["inverse_dynamics_loss"], rel=1e-6)
+
+
+def test_the_planner_denoises_detached_latents_with_the_state_condition_attached(policy):
+    planner_inputs = []
+    policy.model.planner.register_forward_pre_hook(lambda module, args: planner_inputs.append(args))
+    policy.train()
+    policy.forward(training_batch(policy.config))
+    noisy_plan, _, _, _, current_state = planner_inputs[-1]
+    assert not noisy_plan.requires_grad  # the planner cannot reshape its own targets
+    assert current_state.requires_grad  # the state condition trains the encoder
+
+
+def test_every_denoising_step_sees_the_current_latent_as_the_first_state(policy):
+    config = policy.config
+    current_latent = torch.randn(2, config.hidden_dim)
+    skill = torch.randn(2, config.hidden_dim)
+    first_states = []
+    policy.model.ema["planner"].register_forward_pre_hook(lambda module, args: first_states.append(args[0][:, 0]))
+    policy.eval()
+    plan = policy.model.sample_plan(current_latent, skill)
+    assert len(first_states) == config.num_train_timesteps  # no num_inference_steps: every step
+    for first_state in first_states:  # the conditional and unconditional halves of each guided step
+        assert torch.equal(first_state, current_latent.repeat(2, 1))
+    assert torch.equal(plan[:, 0], current_latent)
+
+
 @pytest.mark.parametrize("scheduler", ["DDPM", "DDIM"])
 def test_sampling_is_deterministic_under_a_seed(text_encoder, scheduler):
     torch.manual_seed(0)
@@ -383,6 +432,8 @@ def test_wrong_number_of_frames_is_a_clear_error(policy):
         ({"condition_dropout": 1.0}, "condition_dropout"),
         ({"prediction_type": "flow"}, "prediction_type"),
         ({"codebook_dead_code_ratio": 1.0}, "codebook_dead_code_ratio"),
+        ({"unet_dim_mults": ()}, "unet_dim_mults"),
+        ({"unet_dim_mults": (1, 0)}, "unet_dim_mults"),
     ],
 )
 def test_config_rejects_inconsistent_values(text_encoder, overrides, message):
@@ -394,8 +445,29 @@ def test_resnet_backbone_trains_from_scratch(text_encoder):
     torch.manual_seed(0)
     policy = SkillDiffuserPolicy(tiny_config(text_encoder, vision_backbone="resnet18", image_size=32))
     policy.train()
-    loss, _ = policy.forward(training_batch(policy.config, batch_size=2))
-    assert torch.isfinite(loss)
+    (resnet,) = [m for m in policy.model.observation_encoder.modules() if isinstance(m, ResNetEncoder)]
+    first_conv = resnet.backbone.conv1.weight.detach().clone()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    batch = training_batch(policy.config, batch_size=2)
+    inverse_dynamics_losses = []
+    for _ in range(10):
+        loss, info = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        inverse_dynamics_losses.append(info["inverse_dynamics_loss"])
+    assert not torch.equal(resnet.backbone.conv1.weight, first_conv)  # the backbone itself is trained
+    assert inverse_dynamics_losses[-1] < 0.5 * inverse_dynamics_losses[0]
+
+
+@pytest.mark.parametrize("unet_dim_mults", [(2, 4), (1,), (3, 1, 2)])
+def test_any_unet_widths_train_and_plan(text_encoder, unet_dim_mults):
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, unet_dim_mults=unet_dim_mults))  # horizon 4
+    policy.train()
+    loss, _ = policy.forward(training_batch(policy.config))
+    loss.backward()
+    policy.eval()
+    assert policy.predict_action_chunk(rollout_batch()).shape == (BATCH, 3, ACTION_DIM)
 
 
 def test_delta_indices_cover_history_and_plan(text_encoder):

@@ -40,15 +40,17 @@ def test_quickstart_collects_trains_evaluates_and_reports(tmp_path, text_encoder
 
     info = json.loads((out / "eval" / "eval_info.json").read_text())
     assert [(t["task_group"], t["task_id"]) for t in info["per_task"]] == [(TASK, 0)]
-    assert len(info["per_task"][0]["metrics"]["successes"]) == 1
+    successes = info["per_task"][0]["metrics"]["successes"]
+    assert len(successes) == 1 and successes[0] in (True, False)
     assert info["overall"]["n_episodes"] == 1
-    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    assert info["overall"]["pc_success"] == 100.0 * successes[0]
     assert list(info["per_group"]) == [TASK]
     videos = info["overall"]["video_paths"]
     assert videos and Path(videos[0]).is_file()
 
     table = (out / "eval" / "success_table.md").read_text()
-    assert table.startswith("| task | success (%) | episodes |") and f"| {TASK}/0 |" in table
+    assert table.startswith("| task | success (%) | episodes |")
+    assert f"| {TASK}/0 | {100.0 * successes[0]:.1f} | 1 |" in table
     assert (out / "eval" / "success_chart.png").read_bytes()[:4] == b"\x89PNG"
     assert f"checkpoint:  {checkpoint}" in result.stdout
 
