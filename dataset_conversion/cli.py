@@ -46,7 +46,7 @@ def _run_mt10(cfg: Mt10ConvertConfig) -> None:
 
 
 def _run_lorel_collect(cfg: LorelCollectConfig) -> None:
-    from lerobot_skilldiffuser.envs.lorel.collect import collect_lorel
+    from dataset_conversion.lorel_collect import collect_lorel
 
     collect_lorel(cfg)
 

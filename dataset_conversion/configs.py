@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from dataset_conversion.mt10_tasks import Instructions
+from lerobot_skilldiffuser.envs.mt10_tasks import Instructions
 
 # Type aliases, not inline `Literal[...]`: draccus only finds a field's help comment when the
 # annotation has no quotes in it.

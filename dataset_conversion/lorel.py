@@ -15,20 +15,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_IMAGES, OBS_STATE
 from lerobot.utils.utils import SuppressProgressBars
 from tqdm import tqdm
 
 from dataset_conversion.configs import LorelConvertConfig, Robot
 from dataset_conversion.errors import ConversionInputError
 from dataset_conversion.lorel_hdf5 import (
-    RGB_CHANNELS,
     LorelLayout,
     check_values,
     inspect_layout,
     iter_chunks,
     to_uint8_image,
 )
-from dataset_conversion.lorel_labels import DROPPED_WORDS, LABEL_COLUMNS, drop_reason, read_labels
+from dataset_conversion.lorel_labels import DROPPED_WORDS, drop_reason, read_labels
 from dataset_conversion.output import (
     REPORT_FILE,
     WRITE_ONLY_VIDEO_BACKEND,
@@ -37,33 +37,20 @@ from dataset_conversion.output import (
     staged_output,
     write_report,
 )
+from lerobot_skilldiffuser.envs.lorel.data_format import (
+    FPS,
+    FRAME_SKIP,
+    LABEL_COLUMNS,
+    RGB_CHANNELS,
+    SAWYER_ACTION_NAMES,
+    SAWYER_STATE_NAMES,
+    TIMESTEP_S,
+)
 
 logger = logging.getLogger(__name__)
 
-# The LOReL env advances MuJoCo by 5 steps of 2.5 ms per action.
-FRAME_SKIP = 5
-TIMESTEP_S = 0.0025
-FPS = round(1 / (FRAME_SKIP * TIMESTEP_S))  # 80
-
 IMAGE_NAMES = ["height", "width", "channels"]
-SAWYER_IMAGE_KEY = "observation.image"
-FRANKA_IMAGE_KEY = "observation.images.view{view}"
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
-# qpos layout of the LOReL Sawyer scene (lorel-reference.md).
-SAWYER_STATE_NAMES = [
-    *(f"sawyer_joint_{joint}" for joint in range(7)),
-    "right_finger",
-    "left_finger",
-    "white_mug_x",
-    "white_mug_y",
-    "black_mug_x",
-    "black_mug_y",
-    "faucet_angle",
-    "drawer_slide",
-]
-# xyz delta of the hand, a rotation the env ignores (stored random), gripper (+1 closes, -1 opens).
-SAWYER_ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "rotation_unused", "gripper"]
+FRANKA_IMAGE_KEY = f"{OBS_IMAGES}.view{{view}}"
 
 ROUNDING_RULE = "uint8 = rint(x * 255) in float32, rounding half to even (np.rint); x in [0, 1]"
 FPS_DERIVATION = f"1 / (frame_skip {FRAME_SKIP} x timestep {TIMESTEP_S} s) = {FPS}"
@@ -155,7 +142,7 @@ def plan_episodes(labels: list[tuple[str, ...]], columns: tuple[str, ...], keep_
 def image_keys(robot: Robot, num_views: int) -> list[str]:
     """One image feature per camera view, in the order the views are stacked in the channels."""
     if robot == "sawyer":
-        return [SAWYER_IMAGE_KEY]
+        return [OBS_IMAGE]
     return [FRANKA_IMAGE_KEY.format(view=view) for view in range(num_views)]
 
 
@@ -172,8 +159,8 @@ def lorel_features(robot: Robot, layout: LorelLayout, use_videos: bool) -> dict[
     else:  # Franka: the state layout and action semantics are not documented
         state_names = [f"state_{dim}" for dim in range(layout.state_dim)]
         action_names = [f"action_{dim}" for dim in range(len(SAWYER_ACTION_NAMES))]
-    features[STATE_KEY] = {"dtype": "float32", "shape": (len(state_names),), "names": state_names}
-    features[ACTION_KEY] = {"dtype": "float32", "shape": (len(action_names),), "names": action_names}
+    features[OBS_STATE] = {"dtype": "float32", "shape": (len(state_names),), "names": state_names}
+    features[ACTION] = {"dtype": "float32", "shape": (len(action_names),), "names": action_names}
     return features
 
 
@@ -198,8 +185,8 @@ def _write_episodes(
                             )  # (H, W, 3)
                             for view, key in enumerate(views)
                         }
-                        frame[STATE_KEY] = states[offset, step]
-                        frame[ACTION_KEY] = actions[offset, step]
+                        frame[OBS_STATE] = states[offset, step]
+                        frame[ACTION] = actions[offset, step]
                         frame["task"] = task
                         dataset.add_frame(frame)
                     dataset.save_episode()

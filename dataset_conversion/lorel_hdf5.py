@@ -17,16 +17,18 @@ from tqdm import tqdm
 
 from dataset_conversion.configs import Robot
 from dataset_conversion.errors import ConversionInputError
+from lerobot_skilldiffuser.envs.lorel.data_format import (
+    ACTION_DIM,
+    ACTIONS_KEY,
+    CAMERA_VIEWS,
+    IMAGES_KEY,
+    PIXEL_SCALE,
+    RGB_CHANNELS,
+    STATE_DIM,
+    STATES_KEY,
+)
 
-IMAGES_KEY = "sim/ims"
-ACTIONS_KEY = "sim/actions"
-STATES_KEY = "sim/state"
-ACTION_DIM = 5
-SAWYER_STATE_DIM = 15
-RGB_CHANNELS = 3
-CAMERA_VIEWS: dict[Robot, int] = {"sawyer": 1, "franka": 4}
 IMAGE_DTYPE = np.dtype(np.float32)
-IMAGE_SCALE = np.float32(255)
 
 
 @dataclass(frozen=True)
@@ -51,7 +53,7 @@ def to_uint8_image(images: np.ndarray) -> np.ndarray:
 
     For a frame stored as render / 255 this gives back the rendered uint8 frame exactly.
     """
-    return np.rint(images * IMAGE_SCALE).astype(np.uint8)
+    return np.rint(images * np.float32(PIXEL_SCALE)).astype(np.uint8)
 
 
 def inspect_layout(path: Path, robot: Robot) -> LorelLayout:
@@ -66,7 +68,7 @@ def inspect_layout(path: Path, robot: Robot) -> LorelLayout:
         datasets = _datasets(path, file)
         images, actions, states = datasets[IMAGES_KEY], datasets[ACTIONS_KEY], datasets[STATES_KEY]
         num_views = CAMERA_VIEWS[robot]
-        state_dim = SAWYER_STATE_DIM if robot == "sawyer" else "D"
+        state_dim = STATE_DIM if robot == "sawyer" else "D"
         _check_shape(path, IMAGES_KEY, images, ("N", "T", "H", "W", RGB_CHANNELS * num_views))
         _check_shape(path, ACTIONS_KEY, actions, ("N", "T", ACTION_DIM))
         _check_shape(path, STATES_KEY, states, ("N", "T", state_dim))

@@ -6,12 +6,8 @@ import pandas as pd
 
 from dataset_conversion.configs import Robot
 from dataset_conversion.errors import ConversionInputError
+from lerobot_skilldiffuser.envs.lorel.data_format import EPISODE_COLUMN, LABEL_COLUMNS
 
-EPISODE_COLUMN = "Episode Number"
-LABEL_COLUMNS: dict[Robot, tuple[str, ...]] = {
-    "sawyer": ("Text Description",),
-    "franka": ("Text Description 1", "Text Description 2"),
-}
 # LOReL, LISA and SkillDiffuser train without the episodes whose label contains these words
 # ("do nothing" from the simulator's labeller, "wave" from the real-robot crowd), or is NaN.
 DROPPED_WORDS = ("nothing", "wave")

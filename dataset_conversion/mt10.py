@@ -1,7 +1,7 @@
 """`skilldiffuser-convert mt10`: Meta-World MT10 scripted-expert demos to a LeRobotDataset v3.
 
 Each episode is one rollout of metaworld's scripted expert, observed as lerobot's MetaworldEnv
-observes it (see mt10_rendering.py), up to and including the action that solved the task:
+observes it (see lerobot_skilldiffuser/envs/mt10_rendering.py), up to and including the action that solved the task:
     observation.image   (S, S, 3) uint8, camera corner2, S = --image_size
     observation.state   (4,) float32, agent_pos: hand x, y, z, gripper opening
     action              (4,) float32 in [-1, 1]: hand dx, dy, dz, gripper (+1 closes)
@@ -22,9 +22,7 @@ from tqdm import tqdm
 
 from dataset_conversion.configs import Mt10ConvertConfig
 from dataset_conversion.errors import ConversionInputError
-from dataset_conversion.mt10_rendering import CAMERA_NAME, CORNER2_POSITION
 from dataset_conversion.mt10_rollout import SlotResult, SlotSpec, collect_slot, init_worker
-from dataset_conversion.mt10_tasks import FPS, MAX_EPISODE_STEPS, MT10_TASKS, instruction, parse_tasks
 from dataset_conversion.output import (
     REPORT_FILE,
     WRITE_ONLY_VIDEO_BACKEND,
@@ -33,6 +31,8 @@ from dataset_conversion.output import (
     staged_output,
     write_report,
 )
+from lerobot_skilldiffuser.envs.mt10_rendering import CAMERA_NAME, CORNER2_POSITION
+from lerobot_skilldiffuser.envs.mt10_tasks import FPS, MAX_EPISODE_STEPS, MT10_TASKS, instruction, parse_tasks
 
 logger = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ import numpy as np
 from metaworld.policies.policy import Policy
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
-from dataset_conversion.mt10_rendering import make_env, observe, reset_env
+from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
 
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # metaworld's and lerobot's action space
 

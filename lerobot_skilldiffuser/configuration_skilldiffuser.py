@@ -1,7 +1,7 @@
 """Configuration of the SkillDiffuser policy (Liang et al., CVPR 2024).
 
-Defaults are the paper's LOReL setup (supplementary Table 10 and the architecture facts in
-the project's reference notes); `configs/` holds the full training setups.
+Defaults are the paper's LOReL setup (its supplementary Table 10 and the authors' released
+architecture); `configs/` holds the full training setups and configs/README.md what they change.
 """
 
 from dataclasses import dataclass, field

@@ -22,7 +22,7 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Subset
 
-from .interpretability.statistics import skill_instruction_purity
+from .skill_statistics import skill_instruction_purity
 
 
 @dataclass

@@ -4,7 +4,6 @@ lerobot's own card calls `ModelCard.validate()`, which asks the Hub even offline
 rendered locally from `templates/skilldiffuser_model_card.md` and needs no network.
 """
 
-import math
 import shlex
 import sys
 from importlib.resources import files
@@ -13,10 +12,9 @@ from pathlib import Path
 from huggingface_hub import ModelCard, ModelCardData
 from lerobot.policies.pretrained import _build_card_context
 
-from .eval_summary import load_success_rows
+from .eval_results import load_success_rows
+from .skill_statistics import USED_SKILL_MIN_SHARE, usage_from_counts
 
-# A skill "is used" when it holds at least this share of the codebook's EMA assignments.
-USED_SKILL_MIN_SHARE = 0.01
 # Where the card looks for evaluation results: `lerobot-eval --output_dir=<train output_dir>/eval`.
 EVAL_INFO_RELATIVE_PATH = Path("eval") / "eval_info.json"
 MODEL_CARD_TEMPLATE = "skilldiffuser_model_card.md"
@@ -29,11 +27,11 @@ def training_command() -> str:
 
 def codebook_summary(shares: list[float]) -> dict:
     """Shares of assignments per skill -> perplexity and number of used skills."""
-    entropy = -sum(share * math.log(share) for share in shares if share > 0)
+    usage = usage_from_counts(shares)
     return {
         "shares": shares,
-        "perplexity": math.exp(entropy),
-        "codes_used": sum(share >= USED_SKILL_MIN_SHARE for share in shares),
+        "perplexity": usage.perplexity,
+        "codes_used": usage.codes_used,
         "min_share_percent": 100 * USED_SKILL_MIN_SHARE,
     }
 

@@ -6,6 +6,7 @@ from torch import Tensor, nn
 from vector_quantize_pytorch import VectorQuantize
 
 from .configuration_skilldiffuser import SkillDiffuserConfig
+from .skill_statistics import codebook_usage
 
 
 class SkillPredictor(nn.Module):
@@ -111,8 +112,6 @@ class SkillCodebook(nn.Module):
         return (cluster_size / total if total > 0 else cluster_size).tolist()
 
     def usage(self, indices: Tensor) -> dict[str, float]:
-        """Perplexity and number of distinct codes among the given skill indices (B,)."""
-        counts = torch.bincount(indices.flatten(), minlength=self.num_skills).float()
-        probs = counts / counts.sum()
-        entropy = -(probs * torch.log(probs.clamp_min(torch.finfo(probs.dtype).tiny))).sum()
-        return {"codebook_perplexity": entropy.exp().item(), "codebook_codes_used": int((counts > 0).sum())}
+        """Perplexity and number of used codes among the given skill indices (B,)."""
+        usage = codebook_usage(indices.flatten().tolist(), self.num_skills)
+        return {"codebook_perplexity": usage.perplexity, "codebook_codes_used": usage.codes_used}

@@ -13,10 +13,10 @@ from metaworld.sawyer_xyz_env import SawyerXYZEnv
 from dataset_conversion.cli import EXIT_USER_ERROR, main
 from dataset_conversion.configs import Mt10ConvertConfig
 from dataset_conversion.mt10 import TaskTally, card_description
-from dataset_conversion.mt10_rendering import make_env, observe, reset_env
 from dataset_conversion.mt10_rollout import rollout_seed, run_expert
-from dataset_conversion.mt10_tasks import FPS, MAX_EPISODE_STEPS, MT10_TASKS, PAPER_INSTRUCTIONS, instruction
 from dataset_conversion.output import REPORT_FILE
+from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
+from lerobot_skilldiffuser.envs.mt10_tasks import FPS, MAX_EPISODE_STEPS, MT10_TASKS, PAPER_INSTRUCTIONS, instruction
 
 REPO_ID = "test/mt10"
 TASKS = ("reach-v3", "drawer-close-v3")  # their experts succeed in under 100 steps

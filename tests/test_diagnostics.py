@@ -4,10 +4,10 @@ import math
 
 import pytest
 import torch
+from test_policy import BATCH, training_batch
 
 from lerobot_skilldiffuser.diagnostics import plan_quality
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
-from test_policy import BATCH, training_batch
 from tiny_setup import TASKS, tiny_config
 
 

@@ -7,10 +7,10 @@ from lerobot.envs.factory import make_env, make_env_pre_post_processors
 from lerobot.envs.metaworld import TASK_DESCRIPTIONS
 from lerobot.scripts.lerobot_eval import rollout
 
-from dataset_conversion.mt10_rendering import make_env as make_metaworld_env
-from dataset_conversion.mt10_rendering import observe, reset_env
-from dataset_conversion.mt10_tasks import MT10_TASKS, PAPER_INSTRUCTIONS
 from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
+from lerobot_skilldiffuser.envs.mt10_rendering import make_env as make_metaworld_env
+from lerobot_skilldiffuser.envs.mt10_rendering import observe, reset_env
+from lerobot_skilldiffuser.envs.mt10_tasks import MT10_TASKS, PAPER_INSTRUCTIONS
 from tiny_setup import untrained_env_policy
 
 ROLLOUT_STEPS = 3

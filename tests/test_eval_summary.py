@@ -8,12 +8,13 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from lerobot_skilldiffuser.eval_summary import load_success_rows, main, markdown_table
+from lerobot_skilldiffuser.eval_results import load_success_rows, markdown_table
 from lerobot_skilldiffuser.hub import build_model_card
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
+from lerobot_skilldiffuser.tools.eval_summary import main
 from tiny_setup import tiny_config
 
-SUMMARY = [sys.executable, "-m", "lerobot_skilldiffuser.eval_summary"]
+SUMMARY = [sys.executable, "-m", "lerobot_skilldiffuser.tools.eval_summary"]
 
 
 def eval_info(successes: dict[tuple[str, int], list[bool]]) -> dict:

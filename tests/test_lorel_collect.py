@@ -10,7 +10,7 @@ from dataset_conversion.cli import main as convert_main
 from dataset_conversion.configs import LorelCollectConfig
 from dataset_conversion.errors import ConversionInputError
 from dataset_conversion.lorel import SAWYER_STATE_NAMES
-from lerobot_skilldiffuser.envs.lorel.collect import (
+from dataset_conversion.lorel_collect import (
     NOTHING,
     collect_lorel,
     label_clauses,

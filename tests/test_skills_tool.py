@@ -29,15 +29,15 @@ from lerobot_skilldiffuser.interpretability.dataset_skills import (
 )
 from lerobot_skilldiffuser.interpretability.errors import SkillsToolError
 from lerobot_skilldiffuser.interpretability.plots import plot_skill_word_heatmap, save_figure, save_wordcloud
-from lerobot_skilldiffuser.interpretability.statistics import (
+from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
+from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
+from lerobot_skilldiffuser.skill_statistics import (
     codebook_usage,
     skill_instruction_purity,
     skill_word_counts,
     tokenize,
     top_words,
 )
-from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
-from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
 from tiny_setup import ACTION_DIM, IMAGE_KEY, IMAGE_SHAPE, STATE_DIM, TASKS, make_tiny_dataset, tiny_config
 
 REPO_ID = "local/tiny"

@@ -12,7 +12,7 @@ Compared with lerobot's own `--env.type=metaworld`:
   times faster on a CPU;
 - episodes last at most `--env.episode_length` steps.
 Frames, camera, flip and `agent_pos` are those of the converter: both build their envs in
-`dataset_conversion.mt10_rendering`. This module stays light (no metaworld import), because
+`lerobot_skilldiffuser.envs.mt10_rendering`. This module stays light (no metaworld import), because
 lerobot imports the plugin at the start of every run.
 """
 
@@ -23,7 +23,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
-from dataset_conversion.mt10_tasks import (
+from .mt10_tasks import (
     ACTION_DIM,
     AGENT_POS_DIM,
     FPS,

@@ -2,15 +2,15 @@
 
 from lerobot.envs.metaworld import MetaworldEnv
 
-from dataset_conversion.mt10_rendering import make_env
-from dataset_conversion.mt10_tasks import Instructions, instruction
+from .mt10_rendering import make_env
+from .mt10_tasks import Instructions, instruction
 
 
 class MT10Env(MetaworldEnv):
     """lerobot's Meta-World gym env with the paper's instruction, any frame size and fast rendering.
 
     Everything else (reset seeding, the corner2 flip, `agent_pos`, success and termination) is
-    lerobot's; only the underlying metaworld env is built by `dataset_conversion.mt10_rendering`,
+    lerobot's; only the underlying metaworld env is built by `lerobot_skilldiffuser.envs.mt10_rendering`,
     as the MT10 converter builds it.
     """
 

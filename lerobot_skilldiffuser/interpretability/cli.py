@@ -40,11 +40,7 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.import_utils import register_third_party_plugins
 
 from ..modeling_skilldiffuser import SkillDiffuserPolicy
-from . import plots
-from .dataset_skills import EpisodeSkills, open_planning_dataset, predict_dataset_skills
-from .errors import SkillsToolError
-from .rollouts import ForcedSkillEpisode, forced_skill_rollouts
-from .statistics import (
+from ..skill_statistics import (
     DEFAULT_STOP_WORDS,
     CodebookUsage,
     SkillPurity,
@@ -54,6 +50,10 @@ from .statistics import (
     skill_word_counts,
     top_words,
 )
+from . import plots
+from .dataset_skills import EpisodeSkills, open_planning_dataset, predict_dataset_skills
+from .errors import SkillsToolError
+from .rollouts import ForcedSkillEpisode, forced_skill_rollouts
 
 PROG = "skilldiffuser-skills"
 EXIT_USER_ERROR = 2

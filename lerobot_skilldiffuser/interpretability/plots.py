@@ -11,8 +11,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from wordcloud import WordCloud
 
+from ..skill_statistics import CodebookUsage, SkillWordCounts, diagonal_order, normalize_columns
 from .rollouts import ForcedSkillEpisode
-from .statistics import CodebookUsage, SkillWordCounts, diagonal_order, normalize_columns
 
 # Layout: inches per heat-map cell and per rollout frame, plus room for labels and titles.
 HEATMAP_CELL_INCHES = (0.45, 0.28)

@@ -21,7 +21,8 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
-from .tasks import ACTION_DIM, DEFAULT_SUITE, FPS, IMAGE_SIZE, STATE_DIM, EvalTask, parse_suites
+from .data_format import ACTION_DIM, FPS, IMAGE_SIZE, STATE_DIM
+from .tasks import DEFAULT_SUITE, EvalTask, parse_suites
 
 
 @EnvConfig.register_subclass("lorel")

@@ -23,30 +23,30 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .scene import CAMERA, build_model
-from .tasks import (
+from .data_format import (
     BLACK_MUG_X,
     BLACK_MUG_Y,
     DRAWER,
     EPISODE_LENGTH,
     FAUCET,
     FPS,
+    FRAME_SKIP,
     IMAGE_SIZE,
-    RESETS,
+    MUG_CENTER,
     STATE_DIM,
     WHITE_MUG_X,
     WHITE_MUG_Y,
-    EvalTask,
 )
+from .scene import CAMERA, build_model
+from .tasks import RESETS, EvalTask
 
-# LOReL: action bounds, scale, mocap box, hand orientation, frame skip.
+# LOReL: action bounds, scale, mocap box, hand orientation.
 ACTION_LOW = np.array([-1.0, -1.0, -1.0, -math.pi, -1.0], dtype=np.float32)
 ACTION_HIGH = np.array([1.0, 1.0, 1.0, math.pi, 1.0], dtype=np.float32)
 ACTION_SCALE = 0.2
 MOCAP_LOW = np.array([-0.3, 0.4, 0.0])
 MOCAP_HIGH = np.array([0.3, 0.8, 0.15])
 HAND_QUAT = np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0])
-FRAME_SKIP = 5
 # LOReL: the collection reset.
 HAND_HOME = np.array([0.0, 0.5, 0.07])  # with probability HOME_PROBABILITY
 HOME_PROBABILITY = 0.5
@@ -55,8 +55,8 @@ WARM_UP_ROUNDS = 100  # rounds of 5 physics steps, hand held at its target, grip
 RELEASE_ROUNDS = 100  # rounds of 5 physics steps, ctrl 0
 SETTLE_STEPS = 100  # physics steps before the first observation
 OPEN_CTRL = np.array([-1.0, 1.0])
-# Collection ranges: each mug (-0.2, 0.65) + U(+-0.1) per axis, faucet U(+-pi/4), drawer U(-0.09, 0).
-MUG_CENTER, MUG_HALF_WIDTH = (-0.2, 0.65), 0.1
+# Collection ranges: each mug MUG_CENTER + U(+-0.1) per axis, faucet U(+-pi/4), drawer U(-0.09, 0).
+MUG_HALF_WIDTH = 0.1
 COLLECTION_RANGES = {
     WHITE_MUG_X: (MUG_CENTER[0] - MUG_HALF_WIDTH, MUG_CENTER[0] + MUG_HALF_WIDTH),
     WHITE_MUG_Y: (MUG_CENTER[1] - MUG_HALF_WIDTH, MUG_CENTER[1] + MUG_HALF_WIDTH),

@@ -12,6 +12,8 @@ from pathlib import Path
 import metaworld
 import mujoco
 
+from .data_format import TIMESTEP_S
+
 ASSETS_DIR = Path(metaworld.__file__).parent / "assets"
 # Setting meshdir/texturedir here makes the included files' "../objects/..." paths resolve.
 SAWYER_XYZ_DIR = ASSETS_DIR / "sawyer_xyz"
@@ -37,7 +39,7 @@ _SCENE_XML = """
 <mujoco model="lorel_sawyer">
   <compiler angle="radian" inertiafromgeom="auto" inertiagrouprange="4 5"
             meshdir="{assets}" texturedir="{assets}"/>
-  <option timestep="0.0025" solver="Newton" iterations="50" tolerance="1e-10"
+  <option timestep="{timestep}" solver="Newton" iterations="50" tolerance="1e-10"
           jacobian="dense" cone="elliptic"/>
   <size nconmax="200"/>
   <visual>
@@ -136,6 +138,7 @@ def scene_xml() -> str:
     return _SCENE_XML.format(
         assets=SAWYER_XYZ_DIR,
         objects=OBJECTS_DIR,
+        timestep=TIMESTEP_S,
         white_mug=_MUG_XML.format(name="mug", material="cmwhite"),
         black_mug=_MUG_XML.format(name="mug2", material="cmblack"),
     )

@@ -1,4 +1,4 @@
-"""LOReL's tasks, success tests, instructions and evaluation suites (lorel-reference.md).
+"""LOReL's tasks, success tests, instructions and evaluation suites.
 
 Pure Python: no MuJoCo, so that the lerobot config can import it at plugin-import time.
 """
@@ -8,23 +8,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# qpos layout of the LOReL Sawyer scene.
-WHITE_MUG_X, WHITE_MUG_Y, BLACK_MUG_X, BLACK_MUG_Y = 9, 10, 11, 12
-FAUCET = 13
-DRAWER = 14
+from .data_format import (
+    BLACK_MUG_X,
+    BLACK_MUG_Y,
+    DRAWER,
+    EPISODE_LENGTH,
+    FAUCET,
+    MUG_CENTER,
+    WHITE_MUG_X,
+    WHITE_MUG_Y,
+)
+
 # LOReL: mugs and drawer must move more than 2 cm, the faucet more than pi/10.
 MOVE_THRESHOLD = 0.02
 TURN_THRESHOLD = math.pi / 10
-EPISODE_LENGTH = 20
-# Observation and action sizes, and the control rate 1 / (frame skip 5 x timestep 0.0025 s).
-IMAGE_SIZE = 64
-STATE_DIM = 15
-ACTION_DIM = 5
-FPS = 80
 COMPOSITION_EPISODE_LENGTH = 40
 
 MUG_AXES = {"white": (WHITE_MUG_X, WHITE_MUG_Y), "black": (BLACK_MUG_X, BLACK_MUG_Y)}
-# In cam0, "left" is world +x, "right" -x, "down" +y, "up" -y (facts, section 4).
+# In cam0, "left" is world +x, "right" -x, "down" +y, "up" -y.
 MUG_DIRECTIONS = {"left": (0, 1), "right": (0, -1), "down": (1, 1), "up": (1, -1)}
 
 
@@ -57,8 +58,8 @@ GOALS: dict[str, Goal] = {
     **_mug_goals(),
 }
 
-# The 6 evaluation tasks (named by their seen instruction) and their evaluation resets
-# (facts, section 6): which qpos coordinates the reset redraws, and the hand position.
+# The 6 evaluation tasks (named by their seen instruction) and their evaluation resets: which
+# qpos coordinates the reset redraws, and the hand position.
 TASKS = (
     "close drawer",
     "open drawer",
@@ -79,8 +80,8 @@ class Reset:
     hand: tuple[float, float, float]
 
 
-# Mug edits: (-0.2, 0.65) + U(+-0.05) per axis.
-MUG_CENTER, MUG_EDIT_HALF_WIDTH = (-0.2, 0.65), 0.05
+# Mug edits: MUG_CENTER + U(+-0.05) per axis.
+MUG_EDIT_HALF_WIDTH = 0.05
 
 
 def _mug_reset(mug: str) -> Reset:
@@ -233,5 +234,6 @@ def _find_instruction(text: str) -> tuple[str, EvalTask]:
                 return suite, task
     raise ValueError(
         f"Unknown LOReL suite or instruction {text!r}: expected one of {SUITES}, "
-        "an instruction of lorel-reference.md, or a comma list of them"
+        "one of their instructions (PHRASINGS and COMPOSITIONS in lerobot_skilldiffuser/envs/lorel/tasks.py), "
+        "or a comma list of them"
     )

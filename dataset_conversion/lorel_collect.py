@@ -29,26 +29,29 @@ from tqdm import tqdm
 
 from dataset_conversion.configs import LorelCollectConfig
 from dataset_conversion.errors import ConversionInputError
-
-from .tasks import (
+from lerobot_skilldiffuser.envs.lorel.data_format import (
     ACTION_DIM,
+    ACTIONS_KEY,
+    EPISODE_COLUMN,
     EPISODE_LENGTH,
-    GOALS,
+    HDF5_FILE,
     IMAGE_SIZE,
-    MOVE_THRESHOLD,
-    MUG_AXES,
-    MUG_DIRECTIONS,
+    IMAGES_KEY,
+    LABEL_COLUMNS,
+    LABELS_FILE,
+    PIXEL_SCALE,
+    RGB_CHANNELS,
     STATE_DIM,
+    STATES_KEY,
 )
+from lerobot_skilldiffuser.envs.lorel.tasks import GOALS, MOVE_THRESHOLD, MUG_AXES, MUG_DIRECTIONS
 
 logger = logging.getLogger(__name__)
 
-HDF5_FILE, LABELS_FILE, STATS_FILE = "data.hdf5", "labels.csv", "label_stats.json"
-IMAGES_KEY, ACTIONS_KEY, STATES_KEY = "sim/ims", "sim/actions", "sim/state"
-EPISODE_COLUMN, LABEL_COLUMN = "Episode Number", "Text Description"
+STATS_FILE = "label_stats.json"
+(LABEL_COLUMN,) = LABEL_COLUMNS["sawyer"]
 NOTHING = "do nothing"
 LABEL_STEP = EPISODE_LENGTH - 1  # the label compares state[0] with state[19], before the 20th action
-PIXEL_SCALE = 255.0
 
 
 @dataclass
@@ -127,7 +130,7 @@ _worker_env = None
 
 
 def _init_worker(fast_rendering: bool) -> None:
-    from .env import LorelEnv  # imports MuJoCo
+    from lerobot_skilldiffuser.envs.lorel.env import LorelEnv  # imports MuJoCo
 
     global _worker_env
     _worker_env = LorelEnv(fast_rendering=fast_rendering)
@@ -193,7 +196,7 @@ def _episodes(jobs: list[tuple[int, int]], cfg: LorelCollectConfig) -> Iterator[
 def _create_datasets(file: h5py.File, episodes: int, compression: int) -> dict[str, h5py.Dataset]:
 
     shapes = {
-        IMAGES_KEY: (IMAGE_SIZE, IMAGE_SIZE, 3),
+        IMAGES_KEY: (IMAGE_SIZE, IMAGE_SIZE, RGB_CHANNELS),
         ACTIONS_KEY: (ACTION_DIM,),
         STATES_KEY: (STATE_DIM,),
     }

@@ -17,7 +17,7 @@ import metaworld
 import numpy as np
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
-from dataset_conversion.mt10_tasks import AGENT_POS_DIM
+from .mt10_tasks import AGENT_POS_DIM
 
 CAMERA_NAME = "corner2"
 CORNER2_POSITION = (0.75, 0.075, 0.7)  # where lerobot's MetaworldEnv puts corner2

@@ -125,22 +125,29 @@ def entropy(probabilities: np.ndarray) -> float:
     return max(float(-(p * np.log(p)).sum()), 0.0)
 
 
+# A skill is used when it holds at least this share of the assignments. One definition for the
+# training log (a batch's codes), the skills tool (the planning points') and the model card (the
+# codebook's EMA counts, which are never exactly zero).
+USED_SKILL_MIN_SHARE = 0.01
+
+
 @dataclass
 class CodebookUsage:
-    """How often each skill code was chosen (the same definitions as `SkillCodebook.usage`)."""
+    """How often each skill code was chosen."""
 
-    counts: list[int]  # (num_skills,)
-    probabilities: list[float]  # (num_skills,), sums to 1
+    counts: list[float]  # (num_skills,) assignments per skill (EMA counts are fractional)
+    probabilities: list[float]  # (num_skills,), sums to 1 (all zero without assignments)
     # exp(entropy of `probabilities`): the effective number of codes, in [1, num_skills].
     perplexity: float
-    codes_used: int
+    codes_used: int  # skills holding at least USED_SKILL_MIN_SHARE of the assignments
     used_skills: list[int]
 
 
-def codebook_usage(skills: Sequence[int], num_skills: int) -> CodebookUsage:
-    counts = np.bincount(np.asarray(skills, dtype=np.int64), minlength=num_skills)
-    probabilities = counts / counts.sum()
-    used = np.flatnonzero(counts)
+def usage_from_counts(counts: Sequence[float]) -> CodebookUsage:
+    counts = np.asarray(counts)
+    total = counts.sum()
+    probabilities = counts / total if total > 0 else np.zeros(len(counts))
+    used = np.flatnonzero(probabilities >= USED_SKILL_MIN_SHARE)
     return CodebookUsage(
         counts=counts.tolist(),
         probabilities=probabilities.tolist(),
@@ -148,6 +155,11 @@ def codebook_usage(skills: Sequence[int], num_skills: int) -> CodebookUsage:
         codes_used=len(used),
         used_skills=used.tolist(),
     )
+
+
+def codebook_usage(skills: Sequence[int], num_skills: int) -> CodebookUsage:
+    """The usage of the skill chosen at each planning point (or batch sample)."""
+    return usage_from_counts(np.bincount(np.asarray(skills, dtype=np.int64), minlength=num_skills))
 
 
 @dataclass

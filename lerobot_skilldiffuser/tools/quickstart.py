@@ -23,6 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import draccus
+from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, PRETRAINED_MODEL_DIR
+
+from .eval_summary import CHART_NAME, TABLE_NAME
 
 LOG_TAIL_LINES = 40
 DEFAULT_POLICY_CONFIG = Path("configs/mt10_cpu.json")
@@ -65,7 +68,7 @@ def commands(cfg: QuickstartConfig) -> list[tuple[str, list[str]]]:
     """The four stages, as (name, argv) of the console scripts they run."""
     bin_dir = Path(sys.executable).parent
     dataset, train, evaluation = cfg.output_dir / "dataset", cfg.output_dir / "train", cfg.output_dir / "eval"
-    checkpoint = train / "checkpoints" / "last" / "pretrained_model"
+    checkpoint = last_checkpoint(train)
     image_size = json.loads(cfg.policy_config.read_text())["policy"]["image_size"]
     train_overrides = [
         *([f"--steps={cfg.train_steps}", f"--save_freq={cfg.train_steps}"] if cfg.train_steps else []),
@@ -106,6 +109,11 @@ def commands(cfg: QuickstartConfig) -> list[tuple[str, list[str]]]:
     ]
 
 
+def last_checkpoint(train_output_dir: Path) -> Path:
+    """Where lerobot-train saves the last checkpoint's policy under its `--output_dir`."""
+    return train_output_dir / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK / PRETRAINED_MODEL_DIR
+
+
 def run_stage(name: str, argv: list[str], log_path: Path, threads: int) -> None:
     print(f"\n[{name}] OMP_NUM_THREADS={threads} {shlex.join(argv)}", flush=True)
     start = time.perf_counter()
@@ -138,10 +146,10 @@ def quickstart(cfg: QuickstartConfig) -> None:
     evaluation = cfg.output_dir / "eval"
     print("\nQuickstart finished:")
     print(f"  dataset:     {cfg.output_dir / 'dataset'}")
-    print(f"  checkpoint:  {cfg.output_dir / 'train' / 'checkpoints' / 'last' / 'pretrained_model'}")
+    print(f"  checkpoint:  {last_checkpoint(cfg.output_dir / 'train')}")
     print(f"  eval info:   {evaluation / 'eval_info.json'}")
-    print(f"  table:       {evaluation / 'success_table.md'}")
-    print(f"  chart:       {evaluation / 'success_chart.png'}")
+    print(f"  table:       {evaluation / TABLE_NAME}")
+    print(f"  chart:       {evaluation / CHART_NAME}")
     print(f"  videos:      {evaluation / 'videos'}")
 
 
