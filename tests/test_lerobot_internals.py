@@ -1,0 +1,32 @@
+"""The private lerobot and metaworld internals this project builds on, pinned (lerobot < 0.7, in
+pyproject.toml) and checked here, so that an upgrade that moves one fails here and not in a run."""
+
+import inspect
+
+from lerobot.envs import configs as env_configs
+from lerobot.envs.metaworld import MetaworldEnv
+from lerobot.policies import pretrained
+
+from lerobot_skilldiffuser.envs.mt10_env import MT10Env
+
+
+def _parameters(function) -> list[str]:
+    return list(inspect.signature(function).parameters)
+
+
+def test_the_model_card_context_builder_takes_what_hub_py_passes():
+    # hub.py: _build_card_context(cfg, dataset_meta, input_features, output_features)
+    assert _parameters(pretrained._build_card_context)[:4] == ["cfg", "dataset_meta", "input_features", "output_features"]
+
+
+def test_the_vector_env_chooser_takes_what_the_env_configs_pass():
+    # envs/mt10.py and envs/lorel/config.py: _make_vec_env_cls(use_async_envs, n_envs)
+    assert _parameters(env_configs._make_vec_env_cls) == ["use_async", "n_envs"]
+
+
+def test_metaworld_env_builds_its_env_through_the_hook_mt10_env_overrides():
+    # MT10Env overrides `_ensure_env` to build the metaworld env with our renderer; lerobot's
+    # MetaworldEnv must still create its env there, lazily, before reset, step and render.
+    assert "_ensure_env" in vars(MT10Env)
+    for method in (MetaworldEnv.reset, MetaworldEnv.step, MetaworldEnv.render):
+        assert "self._ensure_env()" in inspect.getsource(method)
