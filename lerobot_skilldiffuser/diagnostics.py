@@ -11,7 +11,6 @@
 `plan_quality_every` steps; `dataset_plan_quality` measures them on any LeRobotDataset.
 """
 
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import torch
@@ -22,6 +21,7 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Subset
 
+from .nn_utils import evaluation_mode
 from .skill_statistics import skill_instruction_purity
 
 
@@ -43,17 +43,6 @@ class PlanQuality:
         return {f"{prefix}{key}": float(value) for key, value in asdict(self).items()}
 
 
-@contextmanager
-def evaluation_mode(module: nn.Module):
-    """Run `module` in eval mode (no dropout, codebook read-only), then restore its mode."""
-    was_training = module.training
-    module.eval()
-    try:
-        yield module
-    finally:
-        module.train(was_training)
-
-
 @dataclass
 class _PlanOutputs:
     planned: Tensor  # (B, H - 1, A) actions decoded from sampled plans
@@ -70,7 +59,7 @@ def _plan_outputs(model: nn.Module, batch: dict, generator: torch.Generator | No
     with evaluation_mode(model):
         observations = model.observations_from_batch(batch)
         history = {key: frames[:, : config.n_obs_steps] for key, frames in observations.items()}
-        planned, skills = model.plan(history, list(batch["task"]), generator=generator)
+        planned, skills = model.plan_actions(history, list(batch["task"]), generator=generator)
         states = model.encode_states(observations, ema=True)[:, config.n_obs_steps - 1 :]  # (B, H, hidden)
         decoded = model.decode_actions(model.to_latent(states), ema=True)
     target = batch[ACTION]

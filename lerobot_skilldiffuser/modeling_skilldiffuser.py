@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from .configuration_skilldiffuser import SkillDiffuserConfig
 from .diagnostics import plan_quality
 from .hub import build_model_card
-from .nn_utils import make_mlp
+from .nn_utils import evaluation_mode, make_mlp
 from .planner import SkillConditionedPlanner, make_noise_scheduler
 from .skills import SkillCodebook, SkillPredictor
 from .text_encoder import FrozenTextEncoder, instruction_list
@@ -78,60 +78,78 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
         """Called by lerobot-train after each optimizer step: advances the planner's EMA copy."""
         self.model.update_planner_ema()
 
+    # Inference. `predict_skill` and `predict_action_chunk` take the same batch: `task` and, per
+    # observation key, the current observation (B, ...) or a history (B, n_obs_steps, ...), current
+    # last; a current observation stands for a history of n_obs_steps copies of it.
+
     @torch.no_grad()
     def predict_skill(self, batch: dict[str, Tensor | list[str]]) -> Tensor:
-        """Skill index (B,) for `task` and observation histories (B, n_obs_steps, ...), current last.
-
-        Stateless: it neither reads nor changes the rollout history.
-        """
-        return self.model.predict_skill(batch, _tasks(batch))
+        """Skill index (B,) for the batch's instructions and observations. Stateless."""
+        return self.model.predict_skill(self._history_from_batch(batch), _tasks(batch))
 
     @torch.no_grad()
     def predict_action_chunk(
         self, batch: dict[str, Tensor | list[str]], noise: Tensor | None = None, skill_index: Tensor | None = None
     ) -> Tensor:
-        """Plan from current observations (B, ...) and return its actions (B, horizon - 1, action_dim).
+        """Plan and return its actions (B, horizon - 1, action_dim); `current_skill` is its skill.
+
+        As lerobot's diffusion policy: after `select_action` has filled the observation history, the
+        plan starts from that history; otherwise from the batch's observations, and no history is kept.
 
         Args:
-            batch: current observations and `task` strings; pushed onto the observation history.
             noise: optional initial plan noise (B, horizon, hidden_dim).
             skill_index: optional (B,) skill indices to plan with instead of the predicted skill.
         """
-        history = self._push_history(batch)
-        return self._plan(history, _tasks(batch), noise, skill_index)
+        history_filled = len(self._queues[self.config.observation_keys[0]]) > 0
+        history = self._history_from_queues() if history_filled else self._history_from_batch(batch)
+        actions, self.current_skill = self.model.plan_actions(history, _tasks(batch), noise, skill_index)
+        return actions
 
     @torch.no_grad()
     def select_action(
         self, batch: dict[str, Tensor | list[str]], noise: Tensor | None = None, skill_index: Tensor | None = None
     ) -> Tensor:
-        """Next action (B, action_dim); replans when the queue of the current plan is empty.
+        """Next action (B, action_dim) for the current observations (B, ...).
+
+        Pushes the observations onto the history and, when the queue of the current plan is empty,
+        plans with `predict_action_chunk` and queues its first `replan_every` actions.
 
         Args:
-            batch: current observations and `task` strings; pushed onto the observation history.
             noise: optional initial plan noise (B, horizon, hidden_dim) for a new plan.
             skill_index: optional (B,) skill indices that a new plan uses instead of the predicted
                 skill; passing them at every step forces the skill of every plan of the episode.
         """
-        history = self._push_history(batch)
+        self._check_observation_keys(batch)
+        self._queues = populate_queues(self._queues, {key: batch[key] for key in self.config.observation_keys})
         if len(self._queues[ACTION]) == 0:
-            actions = self._plan(history, _tasks(batch), noise, skill_index)  # (B, H - 1, A)
+            actions = self.predict_action_chunk(batch, noise, skill_index)  # (B, H - 1, A)
             self._queues[ACTION].extend(actions[:, : self.config.replan_every].transpose(0, 1))
         return self._queues[ACTION].popleft()
 
-    def _push_history(self, batch: dict[str, Tensor | list[str]]) -> dict[str, Tensor]:
-        keys = self.config.observation_keys
-        missing = [key for key in keys if key not in batch]
+    def _check_observation_keys(self, batch: dict) -> None:
+        missing = [key for key in self.config.observation_keys if key not in batch]
         if missing:
             raise ValueError(f"SkillDiffuser needs the observation keys {missing}, absent from the batch.")
-        self._queues = populate_queues(self._queues, {key: batch[key] for key in keys})
-        return {key: torch.stack(list(self._queues[key]), dim=1) for key in keys}
 
-    def _plan(
-        self, history: dict[str, Tensor], tasks: list[str], noise: Tensor | None, skill_index: Tensor | None
-    ) -> Tensor:
-        actions, skills = self.model.plan(history, tasks, noise=noise, skill_index=skill_index)
-        self.current_skill = skills
-        return actions
+    def _history_from_queues(self) -> dict[str, Tensor]:
+        return {key: torch.stack(list(self._queues[key]), dim=1) for key in self.config.observation_keys}
+
+    def _history_from_batch(self, batch: dict) -> dict[str, Tensor]:
+        """Per observation key a history (B, n_obs_steps, ...) from a current observation or a history."""
+        self._check_observation_keys(batch)
+        n_obs = self.config.n_obs_steps
+        history = {}
+        for key in self.config.observation_keys:
+            value, frame_ndim = batch[key], len(self.config.input_features[key].shape)
+            if value.ndim == frame_ndim + 1:  # (B, ...): one current observation
+                value = value.unsqueeze(1).expand(-1, n_obs, *value.shape[1:])
+            elif value.ndim != frame_ndim + 2 or value.shape[1] != n_obs:
+                raise ValueError(
+                    f"`{key}` must be a current observation (B, ...) or a history of n_obs_steps={n_obs} "
+                    f"frames (B, {n_obs}, ...); got shape {tuple(value.shape)}."
+                )
+            history[key] = value
+        return history
 
 
 class SkillDiffuserModel(nn.Module):
@@ -191,9 +209,10 @@ class SkillDiffuserModel(nn.Module):
         return self.network("skill_predictor", ema)(text_features, text_padding, state_history)
 
     def predict_skill(self, observations: dict[str, Tensor], tasks: list[str]) -> Tensor:
-        """Observation history (B, n_obs_steps, ...) -> skill index (B,), with the EMA networks."""
-        states = self.encode_states(observations, ema=True)
-        _, indices, _ = self.codebook(self.skill_vector(states, tasks, ema=True))
+        """Observation history (B, n_obs_steps, ...) -> skill index (B,), with the EMA networks in eval mode."""
+        with evaluation_mode(self):
+            states = self.encode_states(observations, ema=True)
+            _, indices, _ = self.codebook(self.skill_vector(states, tasks, ema=True))
         return indices
 
     # Training.
@@ -365,7 +384,7 @@ class SkillDiffuserModel(nn.Module):
         pairs = torch.cat([latent_plan[:, :-1], latent_plan[:, 1:]], dim=-1)  # (B, H - 1, 2D)
         return self.network("inverse_dynamics", ema)(pairs)
 
-    def plan(
+    def plan_actions(
         self,
         observations: dict[str, Tensor],
         tasks: list[str],
@@ -375,20 +394,22 @@ class SkillDiffuserModel(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """Observation history (B, n_obs_steps, ...) -> actions (B, H - 1, action_dim) and skill indices (B,).
 
-        Plans with the EMA networks. With `skill_index` (B,) the plan uses those codebook entries
-        instead of the predicted skill. Actions are in the normalized space, clamped to [-1, 1]
-        when actions are min-max normalized.
+        Samples a plan (`sample_plan`) with the EMA networks, in eval mode, and decodes its actions.
+        With `skill_index` (B,) the plan uses those codebook entries instead of the predicted skill.
+        Actions are in the normalized space, clamped to [-1, 1] when actions are min-max normalized.
         """
-        states = self.encode_states(observations, ema=True)  # (B, n_obs, hidden)
-        if skill_index is None:
-            skill, skill_index, _ = self.codebook(self.skill_vector(states, tasks, ema=True))
-        else:
-            skill = self.codebook.embed(skill_index.to(states.device))
-        latent_plan = self.sample_plan(self.to_latent(states[:, -1]), skill, noise, generator)  # (B, H, hidden)
-        actions = self.decode_actions(latent_plan, ema=True)
+        with evaluation_mode(self):
+            states = self.encode_states(observations, ema=True)  # (B, n_obs, hidden)
+            if skill_index is None:
+                skill, chosen, _ = self.codebook(self.skill_vector(states, tasks, ema=True))
+            else:
+                chosen = skill_index.to(states.device)
+                skill = self.codebook.embed(chosen)
+            latent_plan = self.sample_plan(self.to_latent(states[:, -1]), skill, noise, generator)  # (B, H, hidden)
+            actions = self.decode_actions(latent_plan, ema=True)
         if self.config.normalization_mapping["ACTION"] == NormalizationMode.MIN_MAX:
             actions = actions.clamp(-1.0, 1.0)
-        return actions, skill_index
+        return actions, chosen
 
 
 def _tasks(batch: dict) -> list[str]:

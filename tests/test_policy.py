@@ -125,8 +125,8 @@ def test_text_features_do_not_depend_on_batch_padding(policy):
 def test_select_action_returns_dataset_action_shape_and_replans_on_schedule(policy):
     policy.eval()
     plans = []
-    original_plan = policy.model.plan
-    policy.model.plan = lambda *args, **kwargs: plans.append(1) or original_plan(*args, **kwargs)
+    original_plan = policy.model.plan_actions
+    policy.model.plan_actions = lambda *args, **kwargs: plans.append(1) or original_plan(*args, **kwargs)
     steps = 2 * policy.config.replan_every + 1
     for _ in range(steps):
         action = policy.select_action(rollout_batch())
@@ -143,6 +143,41 @@ def test_predict_action_chunk_returns_whole_plan(policy):
     policy.eval()
     chunk = policy.predict_action_chunk(rollout_batch())
     assert chunk.shape == (BATCH, policy.config.horizon - 1, ACTION_DIM)
+
+
+def test_select_action_delegates_to_predict_action_chunk_with_the_history(policy):
+    policy.eval()
+    seen = []
+    original = policy.predict_action_chunk
+    policy.predict_action_chunk = lambda batch, *args: seen.append(policy._history_from_queues()) or original(batch, *args)
+    first, second = rollout_batch(), rollout_batch()
+    policy.select_action(first)
+    for _ in range(policy.config.replan_every):
+        policy.select_action(second)
+    assert len(seen) == 2  # a wrapper of predict_action_chunk sees every plan
+    assert torch.equal(seen[1][IMAGE_KEY][:, -1], second[IMAGE_KEY])
+
+
+def test_inference_reads_the_codebook_and_keeps_the_mode(text_encoder):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, n_obs_steps=2))
+    policy.train()
+    policy.forward(training_batch(policy.config))  # k-means initialisation
+    codes = policy.model.codebook.codes.clone()
+    batch = rollout_batch()
+    current = policy.predict_skill(batch)
+    history = policy.predict_skill({**batch, IMAGE_KEY: torch.stack([batch[IMAGE_KEY]] * 2, dim=1)})
+    assert torch.equal(current, history)  # a current observation stands for a history of copies
+    policy.predict_action_chunk(batch)
+    assert torch.equal(policy.model.codebook.codes, codes)  # no k-means, no EMA update
+    assert policy.training and policy.model.codebook.training
+    assert all(len(queue) == 0 for queue in policy._queues.values())  # no history kept
+
+
+def test_a_history_of_the_wrong_length_is_a_clear_error(policy):
+    batch = rollout_batch()
+    with pytest.raises(ValueError, match="history of n_obs_steps=1 frames"):
+        policy.predict_skill({**batch, IMAGE_KEY: torch.stack([batch[IMAGE_KEY]] * 3, dim=1)})
 
 
 def test_forced_skill_changes_the_plan(policy):

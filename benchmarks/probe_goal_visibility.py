@@ -1,0 +1,106 @@
+"""Can a frame show where reach-v3's goal is? A perception probe for the learning benchmark.
+
+    python benchmarks/probe_goal_visibility.py --image_size=32
+
+Renders the first frame of `--episodes` reach-v3 resets (the benchmark's camera and rendering),
+trains the policy's own image encoder (sized by `--policy_config`'s policy, or `--vision_backbone`) with
+a linear read-out to regress the goal position from the frame, and prints, on held-out resets, how
+often the regressed goal lies within reach-v3's success radius of the true one, against always
+answering the mean goal. An encoder that cannot beat the mean goal here cannot steer reach from
+these frames either.
+"""
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+import numpy as np
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from torch import nn
+
+from lerobot_skilldiffuser.configuration_skilldiffuser import LOREL_CONV_BACKBONE, SkillDiffuserConfig
+from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
+from lerobot_skilldiffuser.vision import LorelConvEncoder, ResNetEncoder
+
+TASK = "reach-v3"
+GOAL = slice(36, 39)  # the goal's xyz in metaworld's 39-d observation
+SUCCESS_RADIUS_M = 0.05  # reach-v3 succeeds within 5 cm of the goal
+FIRST_SEED = 10_000  # reset seeds, away from the benchmark's collection and evaluation seeds
+
+
+@dataclass
+class ProbeConfig:
+    policy_config: Path = Path("configs/mt10_cpu.json")
+    # The policy's `vision_backbone` to probe instead of the config's (e.g. "resnet18").
+    vision_backbone: str | None = None
+    image_size: int = 32
+    episodes: int = 2000
+    held_out_fraction: float = 0.15
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 1e-3
+    seed: int = 0
+
+
+def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Frames (N, 3, S, S) in [0, 1] and goals (N, 3) of `cfg.episodes` resets."""
+    env = make_env(TASK, cfg.image_size)
+    frames, goals = [], []
+    for episode in range(cfg.episodes):
+        raw_observation = reset_env(env, FIRST_SEED + episode)
+        frames.append(observe(env, raw_observation).image)
+        goals.append(raw_observation[GOAL].copy())
+    frames = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255
+    return frames, torch.from_numpy(np.stack(goals)).float()
+
+
+def make_encoder(cfg: ProbeConfig) -> nn.Module:
+    policy = json.loads(cfg.policy_config.read_text())["policy"]
+    if cfg.vision_backbone is not None:
+        policy["vision_backbone"] = cfg.vision_backbone
+    encoder_keys = ("vision_backbone", "image_encoder_channels", "image_encoder_mlp_dims")
+    config = SkillDiffuserConfig(
+        device="cpu",
+        image_size=cfg.image_size,
+        **{key: policy[key] for key in encoder_keys if key in policy},
+        input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, cfg.image_size, cfg.image_size))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+    )
+    encoder_class = LorelConvEncoder if config.vision_backbone == LOREL_CONV_BACKBONE else ResNetEncoder
+    return nn.Sequential(encoder_class(config, in_channels=3), nn.Linear(config.hidden_dim, 3))
+
+
+@draccus.wrap()
+def main(cfg: ProbeConfig) -> None:
+    torch.manual_seed(cfg.seed)
+    start = time.perf_counter()
+    frames, goals = render_resets(cfg)
+    render_s = time.perf_counter() - start
+    split = int((1 - cfg.held_out_fraction) * len(goals))
+    mean, std = goals[:split].mean(0), goals[:split].std(0)
+    model = make_encoder(cfg)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    for _ in range(cfg.steps):
+        batch = torch.randint(0, split, (cfg.batch_size,))
+        loss = ((model(frames[batch]) - (goals[batch] - mean) / std) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    model.eval()
+    with torch.no_grad():
+        error = (model(frames[split:]) * std + mean - goals[split:]).norm(dim=1)
+    baseline = (mean - goals[split:]).norm(dim=1)
+    print(
+        f"{TASK} at {cfg.image_size}x{cfg.image_size}, {model[0].__class__.__name__}, {split} training / {len(goals) - split} held-out resets, "
+        f"{cfg.steps} steps (render {render_s:.0f} s, total {time.perf_counter() - start:.0f} s)\n"
+        f"  final training loss (z-scored goal, 1.0 = the mean): {loss.item():.3f}\n"
+        f"  encoder:   median error {error.median():.3f} m, within {SUCCESS_RADIUS_M} m: {(error < SUCCESS_RADIUS_M).float().mean():.1%}\n"
+        f"  mean goal: median error {baseline.median():.3f} m, within {SUCCESS_RADIUS_M} m: {(baseline < SUCCESS_RADIUS_M).float().mean():.1%}"
+    )
+
+
+if __name__ == "__main__":
+    main()
