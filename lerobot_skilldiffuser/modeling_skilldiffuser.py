@@ -211,9 +211,13 @@ class SkillDiffuserModel(nn.Module):
     def predict_skill(self, observations: dict[str, Tensor], tasks: list[str]) -> Tensor:
         """Observation history (B, n_obs_steps, ...) -> skill index (B,), with the EMA networks in eval mode."""
         with evaluation_mode(self):
-            states = self.encode_states(observations, ema=True)
-            _, indices, _ = self.codebook(self.skill_vector(states, tasks, ema=True))
+            _, indices = self._planning_skill(self.encode_states(observations, ema=True), tasks)
         return indices
+
+    def _planning_skill(self, states: Tensor, tasks: list[str]) -> tuple[Tensor, Tensor]:
+        """State history (B, n_obs_steps, hidden) -> the quantized skill (B, hidden) and its index (B,)."""
+        quantized, indices, _ = self.codebook(self.skill_vector(states, tasks, ema=True))
+        return quantized, indices
 
     # Training.
 
@@ -401,7 +405,7 @@ class SkillDiffuserModel(nn.Module):
         with evaluation_mode(self):
             states = self.encode_states(observations, ema=True)  # (B, n_obs, hidden)
             if skill_index is None:
-                skill, chosen, _ = self.codebook(self.skill_vector(states, tasks, ema=True))
+                skill, chosen = self._planning_skill(states, tasks)
             else:
                 chosen = skill_index.to(states.device)
                 skill = self.codebook.embed(chosen)
