@@ -48,10 +48,10 @@ class QuickstartConfig:
     # The lerobot-train config (relative paths are taken from the current directory: run it from
     # the repository root, as `make quickstart` does).
     policy_config: Path = DEFAULT_POLICY_CONFIG
-    # Training steps (None: the config's 2000). 900 steps are about 11 minutes of training at the
-    # 0.7 s a step measured on 2 idle cores, sized for a 15-minute run (the whole run, measured with
-    # the CPU shared: 24 minutes).
-    train_steps: int | None = 900
+    # Training steps (None: the config's, 2000 in configs/mt10_cpu.json). Measured on 2 idle cores
+    # that train about 3 steps/s: 2000 steps in 670 s, the whole run in 15 min; slower machines of
+    # the same kind took 0.7 s a step.
+    train_steps: int | None = None
     # Batch size (default: the config's).
     batch_size: int | None = None
     # Evaluation episodes per task.
