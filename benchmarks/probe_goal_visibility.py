@@ -2,12 +2,17 @@
 
     python benchmarks/probe_goal_visibility.py --image_size=32
 
-Renders the first frame of `--episodes` reach-v3 resets (the benchmark's camera and rendering),
+Renders the second frame of `--episodes` reach-v3 episodes (the benchmark's camera and rendering),
 trains the policy's own image encoder (sized by `--policy_config`'s policy, or `--vision_backbone`) with
 a linear read-out to regress the goal position from the frame, and prints, on held-out resets, how
 often the regressed goal lies within reach-v3's success radius of the true one, against always
 answering the mean goal. An encoder that cannot beat the mean goal here cannot steer reach from
 these frames either.
+
+The second frame, after one zero action, and not the first: metaworld's reset moves the goal
+marker without recomputing the scene's kinematics, so the frame rendered right after a reset shows
+the marker where the kinematics last put it, not at the new goal (the centroid of the marker's
+pixels does not correlate with the goal there; it does from the first step on).
 """
 
 import json
@@ -36,6 +41,8 @@ class ProbeConfig:
     policy_config: Path = Path("configs/mt10_cpu.json")
     # The policy's `vision_backbone` to probe instead of the config's (e.g. "resnet18").
     vision_backbone: str | None = None
+    # The policy's `image_encoder_keypoints` to probe instead of the config's (e.g. 32).
+    image_encoder_keypoints: int | None = None
     image_size: int = 32
     episodes: int = 2000
     held_out_fraction: float = 0.15
@@ -46,11 +53,12 @@ class ProbeConfig:
 
 
 def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Frames (N, 3, S, S) in [0, 1] and goals (N, 3) of `cfg.episodes` resets."""
+    """Frames (N, 3, S, S) in [0, 1] after one zero action and goals (N, 3) of `cfg.episodes` resets."""
     env = make_env(TASK, cfg.image_size)
     frames, goals = [], []
     for episode in range(cfg.episodes):
-        raw_observation = reset_env(env, FIRST_SEED + episode)
+        reset_env(env, FIRST_SEED + episode)
+        raw_observation, *_ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
         frames.append(observe(env, raw_observation).image)
         goals.append(raw_observation[GOAL].copy())
     frames = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255
@@ -61,7 +69,9 @@ def make_encoder(cfg: ProbeConfig) -> nn.Module:
     policy = json.loads(cfg.policy_config.read_text())["policy"]
     if cfg.vision_backbone is not None:
         policy["vision_backbone"] = cfg.vision_backbone
-    encoder_keys = ("vision_backbone", "image_encoder_channels", "image_encoder_mlp_dims")
+    if cfg.image_encoder_keypoints is not None:
+        policy["image_encoder_keypoints"] = cfg.image_encoder_keypoints
+    encoder_keys = ("vision_backbone", "image_encoder_channels", "image_encoder_mlp_dims", "image_encoder_keypoints")
     config = SkillDiffuserConfig(
         device="cpu",
         image_size=cfg.image_size,

@@ -44,6 +44,8 @@ class SkillDiffuserConfig(PreTrainedConfig):
             in the paper; actions are min-max scaled to [-1, 1] and planned actions clamped there.
         text_encoder_name: Hugging Face hub id or local directory of the frozen text encoder.
         tokenizer_max_length: Instructions are truncated to this many tokens.
+        text_feature_cache_size: The text features of at most this many distinct instructions are
+            kept (least recently used out first), so rollouts over many instructions do not grow memory.
         vision_backbone: "lorel_conv" (the paper's conv net, trained from scratch) or the name
             of a torchvision ResNet ("resnet18", ...).
         pretrained_backbone_weights: torchvision weights name for a ResNet backbone (for
@@ -53,6 +55,10 @@ class SkillDiffuserConfig(PreTrainedConfig):
         image_encoder_kernel_size: Kernel size of those conv layers (strides alternate 2, 1).
         image_encoder_mlp_dims: Hidden widths of the fully connected layers after the convs;
             the last layer maps to `hidden_dim`.
+        image_encoder_keypoints: None flattens the last feature map into the read-out (the
+            paper's "lorel_conv"; global pooling for a ResNet). K reads out K spatial-softmax
+            keypoints (x, y) instead (lerobot diffusion's read-out), which keeps where small
+            things such as a goal marker are.
         use_state: Add a linear embedding of `observation.state` to the image embedding. The
             paper plans from images only.
         hidden_dim: Width of the skill predictor and of the latent states.
@@ -120,6 +126,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     # Language encoder (frozen).
     text_encoder_name: str = "distilbert-base-uncased"
     tokenizer_max_length: int = 32
+    text_feature_cache_size: int = 1024
 
     # Image encoder.
     vision_backbone: str = LOREL_CONV_BACKBONE
@@ -128,6 +135,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     image_encoder_channels: tuple[int, ...] = (32, 32, 64, 64, 128, 128, 256, 256)
     image_encoder_kernel_size: int = 4
     image_encoder_mlp_dims: tuple[int, ...] = (512, 512, 512, 512)
+    image_encoder_keypoints: int | None = None
     use_state: bool = False
 
     # Skill predictor.
@@ -223,6 +231,12 @@ class SkillDiffuserConfig(PreTrainedConfig):
         if self.pretrained_backbone_weights is not None and self.vision_backbone == LOREL_CONV_BACKBONE:
             raise ValueError(
                 f"`pretrained_backbone_weights` needs a torchvision backbone, not '{LOREL_CONV_BACKBONE}'."
+            )
+        if self.text_feature_cache_size < 1:
+            raise ValueError(f"`text_feature_cache_size` must be positive. Got {self.text_feature_cache_size=}")
+        if self.image_encoder_keypoints is not None and self.image_encoder_keypoints < 1:
+            raise ValueError(
+                f"`image_encoder_keypoints` must be None or positive. Got {self.image_encoder_keypoints=}"
             )
         if self.prediction_type not in PREDICTION_TYPES:
             raise ValueError(f"`prediction_type` must be one of {PREDICTION_TYPES}. Got {self.prediction_type=}")

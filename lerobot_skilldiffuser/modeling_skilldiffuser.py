@@ -158,7 +158,9 @@ class SkillDiffuserModel(nn.Module):
     def __init__(self, config: SkillDiffuserConfig):
         super().__init__()
         self.config = config
-        self.text_encoder = FrozenTextEncoder(config.text_encoder_name, config.tokenizer_max_length)
+        self.text_encoder = FrozenTextEncoder(
+            config.text_encoder_name, config.tokenizer_max_length, config.text_feature_cache_size
+        )
         self.observation_encoder = ObservationEncoder(config)
         self.skill_predictor = SkillPredictor(config, text_dim=self.text_encoder.hidden_size)
         self.codebook = SkillCodebook(config)

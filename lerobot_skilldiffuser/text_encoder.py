@@ -7,6 +7,7 @@ provides it, in training and in `lerobot-eval` alike.
 """
 
 import importlib.util
+from collections import OrderedDict
 from pathlib import Path
 
 import torch
@@ -44,20 +45,22 @@ def resolve_text_encoder_path(name_or_path: str) -> str:
 
 
 class FrozenTextEncoder:
-    """Token features of a frozen encoder, computed once per distinct instruction.
+    """Token features of a frozen encoder, computed once per distinct instruction and kept for the
+    `cache_size` most recently used ones.
 
     Deliberately not an `nn.Module`: its weights are not trained, so they stay out of the
     policy's parameters, optimizer and checkpoint (the checkpoint's config names the encoder).
     The encoder follows the device of the requested features.
     """
 
-    def __init__(self, name_or_path: str, max_length: int):
+    def __init__(self, name_or_path: str, max_length: int, cache_size: int):
         path = resolve_text_encoder_path(name_or_path)
         self.tokenizer = AutoTokenizer.from_pretrained(path)
         self.model = AutoModel.from_pretrained(path).eval().requires_grad_(False)
         self.hidden_size: int = self.model.config.hidden_size
         self.max_length = max_length
-        self._cache: dict[str, Tensor] = {}
+        self.cache_size = cache_size
+        self._cache: OrderedDict[str, Tensor] = OrderedDict()  # least recently used first
 
     @torch.no_grad()
     def _encode_new(self, texts: list[str], device: torch.device) -> None:
@@ -79,6 +82,10 @@ class FrozenTextEncoder:
         if new:
             self._encode_new(new, device)
         features = [self._cache[text].to(device) for text in texts]
+        for text in texts:
+            self._cache.move_to_end(text)
+        while len(self._cache) > self.cache_size:  # only after this batch's features are read
+            self._cache.popitem(last=False)
         lengths = torch.tensor([len(f) for f in features], device=device)  # (B,)
         padded = pad_sequence(features, batch_first=True)  # (B, L, D)
         padding_mask = torch.arange(padded.shape[1], device=device)[None, :] >= lengths[:, None]  # (B, L)

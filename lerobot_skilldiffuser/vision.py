@@ -4,11 +4,30 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 import torchvision
 from einops import rearrange
+from lerobot.policies.diffusion.modeling_diffusion import SpatialSoftmax
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
 
 from .configuration_skilldiffuser import LOREL_CONV_BACKBONE, SkillDiffuserConfig
 from .nn_utils import make_mlp
+
+
+def feature_readout(config: SkillDiffuserConfig, feature_shape: tuple[int, int, int]) -> tuple[nn.Module, int]:
+    """The module from a (N, C, h, w) feature map to flat features, and their width.
+
+    Flattening (the paper) keeps where things are only through the MLP's weights; spatial-softmax
+    keypoints (lerobot's `SpatialSoftmax`) read out each channel's (x, y) centre of mass directly.
+    """
+    channels, height, width = feature_shape
+    if config.image_encoder_keypoints is None:
+        return nn.Flatten(1), channels * height * width
+    if height * width < 2:
+        raise ValueError(
+            f"`image_encoder_keypoints` needs a feature map of more than one cell; `{config.vision_backbone}` "
+            f"at `image_size={config.image_size}` ends in {height}x{width}. Use larger images."
+        )
+    keypoints = SpatialSoftmax(feature_shape, num_kp=config.image_encoder_keypoints)
+    return nn.Sequential(keypoints, nn.Flatten(1)), 2 * config.image_encoder_keypoints
 
 
 class LorelConvEncoder(nn.Module):
@@ -32,16 +51,16 @@ class LorelConvEncoder(nn.Module):
                     "`image_encoder_channels`."
                 )
         self.convs = nn.Sequential(*layers)
-        flat_dim = in_channels * size * size
+        self.readout, flat_dim = feature_readout(config, (in_channels, size, size))
         self.mlp = make_mlp([flat_dim, *config.image_encoder_mlp_dims, config.hidden_dim])
 
     def forward(self, images: Tensor) -> Tensor:
         """(N, C, S, S) in [0, 1] -> (N, hidden_dim)."""
-        return self.mlp(self.convs(images).flatten(1))
+        return self.mlp(self.readout(self.convs(images)))
 
 
 class ResNetEncoder(nn.Module):
-    """A torchvision ResNet trunk with a linear read-out; ImageNet-normalised when pretrained."""
+    """A torchvision ResNet trunk, pooled or keypoint read-out, then linear; ImageNet-normalised when pretrained."""
 
     def __init__(self, config: SkillDiffuserConfig, in_channels: int):
         super().__init__()
@@ -53,10 +72,20 @@ class ResNetEncoder(nn.Module):
         backbone = getattr(torchvision.models, config.vision_backbone)(weights=weights)
         if in_channels != backbone.conv1.in_channels:
             raise ValueError(f"`{config.vision_backbone}` takes RGB images, got {in_channels} channels.")
-        feature_dim = backbone.fc.in_features
-        backbone.fc = nn.Identity()
-        self.backbone = backbone
-        self.readout = nn.Linear(feature_dim, config.hidden_dim)
+        if config.image_encoder_keypoints is None:
+            flat_dim = backbone.fc.in_features
+            backbone.fc = nn.Identity()
+            self.backbone = backbone
+        else:
+            # Drop the global pooling and the classifier: keypoints need the feature map.
+            trunk = nn.Sequential(*list(backbone.children())[:-2])
+            trunk.eval()  # a shape-only dry run: batch norm must not record it
+            with torch.no_grad():
+                feature_shape = trunk(torch.zeros(1, in_channels, config.image_size, config.image_size)).shape[1:]
+            trunk.train()
+            pooling, flat_dim = feature_readout(config, tuple(feature_shape))
+            self.backbone = nn.Sequential(trunk, pooling)
+        self.readout = nn.Linear(flat_dim, config.hidden_dim)
         preset = weights.transforms() if weights is not None else None
         mean = torch.tensor(preset.mean if preset else [0.0] * in_channels).view(1, -1, 1, 1)
         std = torch.tensor(preset.std if preset else [1.0] * in_channels).view(1, -1, 1, 1)

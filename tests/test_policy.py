@@ -9,6 +9,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
+from lerobot_skilldiffuser.text_encoder import FrozenTextEncoder
 from lerobot_skilldiffuser.vision import LorelConvEncoder, ResNetEncoder
 from tiny_setup import ACTION_DIM, IMAGE_KEY, IMAGE_SHAPE, STATE_DIM, TASKS, tiny_config
 
@@ -469,6 +470,7 @@ def test_wrong_number_of_frames_is_a_clear_error(policy):
         ({"codebook_dead_code_ratio": 1.0}, "codebook_dead_code_ratio"),
         ({"unet_dim_mults": ()}, "unet_dim_mults"),
         ({"unet_dim_mults": (1, 0)}, "unet_dim_mults"),
+        ({"image_encoder_keypoints": 0}, "image_encoder_keypoints"),
     ],
 )
 def test_config_rejects_inconsistent_values(text_encoder, overrides, message):
@@ -525,6 +527,57 @@ def test_lorel_conv_encoder_has_the_paper_shape_at_64px(text_encoder):
     assert encoder(torch.rand(2, 3, 64, 64)).shape == (2, 128)
 
 
+def test_keypoint_readout_locates_a_one_pixel_marker(text_encoder):
+    """The reach goal is a pixel or two: the keypoint read-out must find where such a marker is."""
+    torch.manual_seed(0)
+    config = tiny_config(text_encoder, image_encoder_keypoints=8)
+    image_size = config.image_size
+    model = torch.nn.Sequential(LorelConvEncoder(config, in_channels=3), torch.nn.Linear(config.hidden_dim, 2))
+
+    def marked_frames(count: int) -> tuple[torch.Tensor, torch.Tensor]:
+        frames = torch.zeros(count, 3, image_size, image_size)
+        rows, cols = torch.randint(0, image_size, (2, count))
+        frames[torch.arange(count), 0, rows, cols] = 1.0
+        return frames, torch.stack([rows, cols], dim=1).float() / (image_size - 1) * 2 - 1  # (count, 2) in [-1, 1]
+
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for _ in range(150):
+        frames, positions = marked_frames(32)
+        loss = ((model(frames) - positions) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    frames, positions = marked_frames(256)
+    model.eval()
+    with torch.no_grad():
+        error = ((model(frames) - positions) ** 2).mean()
+    assert error < 0.25 * positions.var(dim=0).mean()  # far better than answering the centre
+
+
+def test_resnet_keypoints_need_more_than_one_feature_cell(text_encoder):
+    config = tiny_config(text_encoder, vision_backbone="resnet18", image_size=64, image_encoder_keypoints=8)
+    encoder = ResNetEncoder(config, in_channels=3)  # a 2x2 feature map at 64x64
+    assert encoder.readout.in_features == 2 * 8
+    assert encoder(torch.rand(2, 3, 64, 64)).shape == (2, config.hidden_dim)
+    with pytest.raises(ValueError, match="more than one cell"):
+        SkillDiffuserPolicy(
+            tiny_config(text_encoder, vision_backbone="resnet18", image_size=32, image_encoder_keypoints=8)
+        )
+
+
 def test_too_small_images_for_the_conv_stack_are_a_clear_error(text_encoder):
     with pytest.raises(ValueError, match="too small for 4 conv layers"):
         SkillDiffuserPolicy(tiny_config(text_encoder, image_size=4))
+
+
+def test_text_feature_cache_keeps_only_the_most_recent_instructions(text_encoder):
+    encoder = FrozenTextEncoder(str(text_encoder), max_length=8, cache_size=2)
+    cpu = torch.device("cpu")
+    first, _ = encoder(["open the drawer"], cpu)
+    # Three distinct instructions in one batch, more than the cache holds: all are still encoded.
+    features, padding_mask = encoder(["press the button", "reach the goal", "press the button"], cpu)
+    assert features.shape[0] == padding_mask.shape[0] == 3
+    assert list(encoder._cache) == ["reach the goal", "press the button"]  # least recently used first
+    again, _ = encoder(["open the drawer"], cpu)  # evicted, then encoded anew to the same features
+    assert torch.equal(again, first)
+    assert list(encoder._cache) == ["press the button", "open the drawer"]
