@@ -16,6 +16,8 @@ import numpy as np
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env
 
+from lerobot_skilldiffuser.envs.gl import default_to_headless_gl
+
 
 def steps_per_second(env_cfg: EnvConfig, task: str, steps: int) -> float:
     env = make_env(env_cfg, n_envs=1)[task][0]
@@ -34,7 +36,7 @@ def main() -> None:
     parser.add_argument("--task", default="reach-v3")
     parser.add_argument("--steps", type=int, default=50)
     args = parser.parse_args()
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    default_to_headless_gl()
     import lerobot_skilldiffuser  # noqa: F401  (registers --env.type=mt10)
 
     metaworld = EnvConfig.get_choice_class("metaworld")

@@ -112,7 +112,6 @@ def run(argv: list[str], log_path: Path, threads: int) -> float:
     """Run a console script, its output to `log_path`; returns its wall time in seconds."""
     print(f"$ {shlex.join(argv)}", flush=True)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
-    env.setdefault("MUJOCO_GL", "egl")
     start = time.perf_counter()
     with open(log_path, "w") as log:
         returncode = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO_ROOT).returncode

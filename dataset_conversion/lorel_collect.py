@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from dataset_conversion.configs import LorelCollectConfig
 from dataset_conversion.errors import ConversionInputError
+from lerobot_skilldiffuser.envs.gl import default_to_headless_gl
 from lerobot_skilldiffuser.envs.lorel.data_format import (
     ACTION_DIM,
     ACTIONS_KEY,
@@ -130,7 +131,8 @@ _worker_env = None
 
 
 def _init_worker(fast_rendering: bool) -> None:
-    from lerobot_skilldiffuser.envs.lorel.env import LorelEnv  # imports MuJoCo
+    default_to_headless_gl()
+    from lerobot_skilldiffuser.envs.lorel.env import LorelEnv  # imports MuJoCo, after the GL default
 
     global _worker_env
     _worker_env = LorelEnv(fast_rendering=fast_rendering)

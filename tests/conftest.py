@@ -1,13 +1,13 @@
 """Shared test setup: headless rendering, a tiny local text encoder, a tiny lerobot-train checkpoint."""
 
-import os
-
 import pytest
 
-# Headless rendering for every MuJoCo env in the tests, lerobot's own included (read at the first frame).
-os.environ.setdefault("MUJOCO_GL", "egl")
+from lerobot_skilldiffuser.envs.gl import default_to_headless_gl
 
-from tiny_setup import make_tiny_text_encoder, train_tiny_checkpoint
+# Before any test module imports mujoco: headless rendering for every env, lerobot's own included.
+default_to_headless_gl()
+
+from tiny_setup import make_tiny_text_encoder, train_tiny_checkpoint  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -2,6 +2,8 @@
 
 import json
 import math
+import os
+import subprocess
 import sys
 
 import mujoco
@@ -13,6 +15,7 @@ from lerobot.scripts.lerobot_eval import rollout
 
 from dataset_conversion.lorel import SAWYER_STATE_NAMES, lorel_features
 from dataset_conversion.lorel_hdf5 import LorelLayout
+from lerobot_skilldiffuser.envs.gl import HEADLESS_GL_BACKEND, default_to_headless_gl
 from lerobot_skilldiffuser.envs.lorel.config import LorelEnvConfig
 from lerobot_skilldiffuser.envs.lorel.env import (
     ACTION_SCALE,
@@ -338,3 +341,37 @@ def test_lerobot_eval_writes_per_instruction_and_per_suite_results(tmp_path, tex
     assert [(task["task_group"], task["task_id"]) for task in info["per_task"]] == [("seen", 0), ("human", 0)]
     assert set(info["per_group"]) == {"seen", "human"}
     assert info["overall"]["n_episodes"] == 2
+
+
+def _without_mujoco_gl(script: str) -> subprocess.CompletedProcess:
+    env = {key: value for key, value in os.environ.items() if key != "MUJOCO_GL"}
+    return subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_importing_the_env_leaves_mujoco_gl_alone():
+    result = _without_mujoco_gl(
+        "import os, lerobot_skilldiffuser.envs.lorel.env; print(os.environ.get('MUJOCO_GL'))"
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "None"
+
+
+def test_envs_made_through_the_config_render_headless_by_default():
+    result = _without_mujoco_gl(
+        "import os\n"
+        "from lerobot_skilldiffuser.envs.lorel.config import LorelEnvConfig\n"
+        "env = LorelEnvConfig(task='open drawer', fast_rendering=True).create_envs(n_envs=1)['seen'][0]\n"
+        "observation, _ = env.reset(seed=0)\n"
+        "print(os.environ['MUJOCO_GL'], observation['pixels'].shape, int(observation['pixels'].std() > 0))\n"
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["egl", "(1,", "64,", "64,", "3)", "1"]
+
+
+def test_the_users_mujoco_gl_wins(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    default_to_headless_gl()
+    assert os.environ["MUJOCO_GL"] == "osmesa"
+    monkeypatch.delenv("MUJOCO_GL")
+    default_to_headless_gl()
+    assert os.environ["MUJOCO_GL"] == HEADLESS_GL_BACKEND

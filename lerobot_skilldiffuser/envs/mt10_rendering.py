@@ -10,19 +10,18 @@ and the MT10 evaluation env both build their envs and observations here, so they
 frames.
 """
 
-import os
 from dataclasses import dataclass
 
 import metaworld
 import numpy as np
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
+from .gl import default_to_headless_gl
 from .mt10_tasks import AGENT_POS_DIM
 
 CAMERA_NAME = "corner2"
 CORNER2_POSITION = (0.75, 0.075, 0.7)  # where lerobot's MetaworldEnv puts corner2
 LEROBOT_MT1_SEED = 42  # the seed lerobot's MetaworldEnv builds the MT1 benchmark with
-HEADLESS_GL_BACKEND = "egl"
 
 
 @dataclass(frozen=True)
@@ -34,10 +33,9 @@ class MetaworldObservation:
 def make_env(task: str, image_size: int, fast_rendering: bool = True) -> SawyerXYZEnv:
     """The metaworld v3 env of `task`, set up like lerobot's MetaworldEnv, rendering image_size^2 frames.
 
-    With `fast_rendering` the shadow map and multisampling are off. Set MUJOCO_GL to choose the
-    OpenGL backend; it defaults to EGL, which also works without a display.
+    With `fast_rendering` the shadow map and multisampling are off. MUJOCO_GL follows `envs.gl`.
     """
-    os.environ.setdefault("MUJOCO_GL", HEADLESS_GL_BACKEND)  # read when the first frame is rendered
+    default_to_headless_gl()
     benchmark = metaworld.MT1(task, seed=LEROBOT_MT1_SEED)
     env = benchmark.train_classes[task](
         render_mode="rgb_array", camera_name=CAMERA_NAME, width=image_size, height=image_size

@@ -21,6 +21,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
+from ..gl import default_to_headless_gl
 from .data_format import ACTION_DIM, FPS, IMAGE_SIZE, STATE_DIM
 from .tasks import DEFAULT_SUITE, EvalTask, parse_suites
 
@@ -60,7 +61,8 @@ class LorelEnvConfig(EnvConfig):
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """{suite: {position in the suite: `n_envs` parallel envs of that instruction}}."""
-        from .env import LorelEnv  # imports MuJoCo: only when envs are made
+        default_to_headless_gl()
+        from .env import LorelEnv  # imports MuJoCo: only when envs are made, after the GL default
 
         env_cls = _make_vec_env_cls(use_async_envs, n_envs)
         kwargs = self.gym_kwargs

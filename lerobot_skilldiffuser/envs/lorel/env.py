@@ -16,12 +16,9 @@ objects interpenetrate):
 import math
 import os
 
-# Headless rendering unless the user chose a backend; mujoco reads MUJOCO_GL when it is imported.
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import gymnasium as gym
+import mujoco
+import numpy as np
 
 from .data_format import (
     BLACK_MUG_X,
@@ -130,7 +127,14 @@ class LorelEnv(gym.Env):
     def render(self) -> np.ndarray:
         """The `cam0` frame, (64, 64, 3) uint8, the right way up."""
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
+            try:
+                self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
+            except mujoco.FatalError as err:
+                raise RuntimeError(
+                    f"MuJoCo found no OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} when mujoco was "
+                    "imported). Set MUJOCO_GL=egl (no display needed) or glfw before mujoco is imported, or make "
+                    "envs through `LorelEnvConfig`, which defaults it to egl."
+                ) from err
         self._renderer.update_scene(self.data, camera=CAMERA)
         return self._renderer.render()
 
