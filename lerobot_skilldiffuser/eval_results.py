@@ -15,11 +15,26 @@ class SuccessRow:
 
 
 def load_success_rows(eval_info_path: Path) -> list[SuccessRow]:
-    """One row per evaluated task, then per task group (when it has several tasks), then overall."""
-    info = json.loads(Path(eval_info_path).read_text())
+    """One row per evaluated task, then per task group (when it has several tasks), then overall.
+
+    Raises ValueError, in one line, for a file that is not lerobot-eval's `eval_info.json`.
+    """
+    try:
+        info = json.loads(Path(eval_info_path).read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{eval_info_path} is not valid JSON ({err})") from err
+    if not isinstance(info, dict):
+        raise ValueError(f"{eval_info_path}: not a JSON object; is it lerobot-eval's eval_info.json?")
     for key in ("per_task", "per_group", "overall"):
         if key not in info:
             raise ValueError(f"{eval_info_path}: no `{key}` key; is it lerobot-eval's eval_info.json?")
+    try:
+        return _success_rows(info)
+    except (KeyError, TypeError, AttributeError, ZeroDivisionError) as err:
+        raise ValueError(f"{eval_info_path}: unexpected layout ({type(err).__name__}: {err})") from err
+
+
+def _success_rows(info: dict) -> list[SuccessRow]:
     rows = []
     tasks_per_group: dict[str, int] = {}
     for entry in info["per_task"]:

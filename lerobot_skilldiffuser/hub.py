@@ -4,6 +4,7 @@ lerobot's own card calls `ModelCard.validate()`, which asks the Hub even offline
 rendered locally from `templates/skilldiffuser_model_card.md` and needs no network.
 """
 
+import logging
 import shlex
 import sys
 from importlib.resources import files
@@ -18,6 +19,8 @@ from .skill_statistics import USED_SKILL_MIN_SHARE, usage_from_counts
 # Where the card looks for evaluation results: `lerobot-eval --output_dir=<train output_dir>/eval`.
 EVAL_INFO_RELATIVE_PATH = Path("eval") / "eval_info.json"
 MODEL_CARD_TEMPLATE = "skilldiffuser_model_card.md"
+
+logger = logging.getLogger(__name__)
 
 
 def training_command() -> str:
@@ -57,7 +60,10 @@ def build_model_card(policy, cfg=None, dataset_meta=None) -> ModelCard:
     eval_info = Path(cfg.output_dir) / EVAL_INFO_RELATIVE_PATH if cfg is not None and cfg.output_dir else None
     eval_results = None
     if eval_info is not None and eval_info.is_file():
-        eval_results = {"source": EVAL_INFO_RELATIVE_PATH.as_posix(), "rows": load_success_rows(eval_info)}
+        try:
+            eval_results = {"source": EVAL_INFO_RELATIVE_PATH.as_posix(), "rows": load_success_rows(eval_info)}
+        except ValueError as err:  # as lerobot's card promises: a bad results file never breaks a push
+            logger.warning("The model card has no results: %s", err)
     template = files("lerobot_skilldiffuser").joinpath("templates", MODEL_CARD_TEMPLATE).read_text(encoding="utf-8")
     return ModelCard.from_template(
         card_data,

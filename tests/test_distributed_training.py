@@ -53,7 +53,7 @@ def test_two_process_training_keeps_ranks_identical(trained, text_encoder, tmp_p
         env={"DUMP_DIR": str(dumps), "OMP_NUM_THREADS": "1"},
     )
     assert "Effective batch size: 4 x 2 = 8" in result.stdout + result.stderr
-    rank0, rank1 = (torch.load(dumps / f"rank{r}.pt") for r in (0, 1))
+    rank0, rank1 = (torch.load(dumps / f"rank{r}.pt", weights_only=True) for r in (0, 1))
     assert rank0["step"] == rank1["step"] == STEPS
     assert torch.equal(rank0["codes"], rank1["codes"])
     assert rank0["codes"].abs().sum() > 0  # initialised by k-means, not the zero init

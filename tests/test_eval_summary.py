@@ -1,6 +1,7 @@
 """eval_info.json -> success table, bar chart, and the model card's evaluation section."""
 
 import json
+import logging
 import subprocess
 import sys
 from types import SimpleNamespace
@@ -58,7 +59,16 @@ def test_cli_writes_table_and_chart(eval_info_path, tmp_path):
     assert "| overall | 50.0 | 6 |" in result.stdout
 
 
-@pytest.mark.parametrize("content", [None, "not json", '{"per_task": []}'])
+MALFORMED_EVAL_INFO = [
+    "not json",
+    "[]",
+    '{"per_task": []}',
+    '{"per_task": [{"task_group": "reach-v3"}], "per_group": {}, "overall": {}}',
+    '{"per_task": [], "per_group": {}, "overall": {"n_episodes": 0}}',
+]
+
+
+@pytest.mark.parametrize("content", [None, *MALFORMED_EVAL_INFO])
 def test_bad_input_is_a_one_line_error(tmp_path, content):
     path = tmp_path / "eval_info.json"
     if content is not None:
@@ -81,3 +91,18 @@ def test_model_card_reports_eval_results_when_known(eval_info_path, text_encoder
     assert "From `eval/eval_info.json`" in card
     assert "| drawer-open-v3/0 | 50.0 | 2 |" in card and "| overall | 50.0 | 6 |" in card
     assert "Not evaluated yet" not in card
+
+
+@pytest.mark.parametrize("content", MALFORMED_EVAL_INFO)
+def test_a_malformed_eval_info_gives_a_card_without_results_and_a_warning(tmp_path, text_encoder, content, caplog):
+    path = tmp_path / "eval" / "eval_info.json"
+    path.parent.mkdir()
+    path.write_text(content)
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, repo_id="someone/tiny"))
+    cfg = SimpleNamespace(
+        dataset=SimpleNamespace(repo_id="local/tiny"), output_dir=tmp_path, steps=3, batch_size=4, seed=0, optimizer=None
+    )
+    with caplog.at_level(logging.WARNING, logger="lerobot_skilldiffuser.hub"):
+        card = str(build_model_card(policy, cfg=cfg))
+    assert "Not evaluated yet" in card and "From `eval/eval_info.json`" not in card
+    assert any("no results" in record.getMessage() and str(path) in record.getMessage() for record in caplog.records)

@@ -7,7 +7,6 @@ Writes `success_table.md` and `success_chart.png` next to `eval_info.json` (or i
 groups with several tasks get an average row, and the last row is the overall average.
 """
 
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,8 +50,8 @@ def summarize(cfg: EvalSummaryConfig) -> None:
         sys.exit(f"skilldiffuser-eval-summary: {cfg.eval_info} does not exist")
     try:
         rows = load_success_rows(cfg.eval_info)
-    except (ValueError, KeyError, json.JSONDecodeError) as error:
-        sys.exit(f"skilldiffuser-eval-summary: {cfg.eval_info}: not a lerobot-eval eval_info.json ({error})")
+    except ValueError as error:  # the message names the file
+        sys.exit(f"skilldiffuser-eval-summary: {error}")
     output_dir = cfg.output_dir or cfg.eval_info.parent
     output_dir.mkdir(parents=True, exist_ok=True)
     table = markdown_table(rows)
