@@ -4,7 +4,17 @@ import json
 import sys
 import textwrap
 
-from tiny_setup import ACTION_DIM, LEROBOT_TRAIN, lerobot_train_args, run_command
+import torch
+from safetensors.torch import load_file
+
+from tiny_setup import (
+    ACTION_DIM,
+    LEROBOT_TRAIN,
+    lerobot_train_args,
+    make_tiny_dataset,
+    run_command,
+    tiny_policy_cli_args,
+)
 
 
 def run_python(code: str) -> str:
@@ -93,3 +103,40 @@ def test_eval_time_overrides_reach_the_loaded_policy(trained):
     assert policy.model.config.guidance_weight == 1.8
     assert isinstance(policy.model.noise_scheduler, DDIMScheduler)
     assert policy.model.config.num_inference_steps == 5
+
+
+def test_resume_continues_exactly(tmp_path, text_encoder):
+    """2 steps then `--resume=true` to 4 gives the weights of 4 steps straight: model, codebook (its
+    EMA buffers and k-means state), EMA planner and its step counter, optimizer and scheduler."""
+    dataset = make_tiny_dataset(tmp_path / "dataset", episodes=2, frames=6)  # 2 x (6 - 3) samples
+    common = [
+        "--policy.type=skilldiffuser",
+        "--policy.push_to_hub=false",
+        "--policy.device=cpu",
+        *tiny_policy_cli_args(text_encoder),
+        "--policy.planner_ema_decay=0.9",
+        "--policy.planner_ema_start_step=1",
+        "--policy.planner_ema_update_every=1",
+        "--seed=0",
+    ]
+
+    def train(output_dir, steps: int) -> None:
+        args = lerobot_train_args(dataset, output_dir, steps=steps)
+        args = [arg for arg in args if not arg.startswith(("--save_freq", "--batch_size"))]
+        run_command([LEROBOT_TRAIN, *common, *args, "--save_freq=2", "--batch_size=6"])  # one batch per epoch
+
+    train(tmp_path / "straight", steps=4)
+    train(tmp_path / "resumed", steps=2)
+    config = tmp_path / "resumed" / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
+    run_command([LEROBOT_TRAIN, f"--config_path={config}", "--resume=true", "--steps=4"])
+
+    def weights(run: str) -> dict:
+        return load_file(tmp_path / run / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors")
+
+    straight, resumed = weights("straight"), weights("resumed")
+    assert straight.keys() == resumed.keys()
+    assert any(key.startswith("model.codebook") for key in straight) and any("ema" in key for key in straight)
+    differences = {key: (straight[key].float() - resumed[key].float()).abs().max().item() for key in straight}
+    assert max(differences.values()) <= 1e-5, sorted(differences.items(), key=lambda item: -item[1])[:5]
+    first = load_file(tmp_path / "resumed" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors")
+    assert any(not torch.equal(first[key], resumed[key]) for key in first)  # the resumed run did train
