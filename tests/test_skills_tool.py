@@ -464,3 +464,39 @@ def test_cli_bad_policy_path_fails_with_one_line(tmp_path):
     last_line = result.stderr.strip().splitlines()[-1]
     assert last_line.startswith("skilldiffuser-skills: error: --policy.path=") and str(missing) in last_line
     assert not output_dir.exists()
+
+
+def _broken_checkpoint(checkpoint: dict, tmp_path: Path, breakage: str) -> Path:
+    broken = tmp_path / "broken_checkpoint"
+    shutil.copytree(checkpoint["checkpoint"], broken)
+    if breakage == "truncated weights":
+        weights = broken / "model.safetensors"
+        weights.write_bytes(weights.read_bytes()[:1000])
+    elif breakage == "sizes unlike the weights":
+        config = json.loads((broken / "config.json").read_text())
+        config["hidden_dim"] *= 2
+        (broken / "config.json").write_text(json.dumps(config))
+    elif breakage == "no processor files":
+        for processor_file in broken.glob("policy_*processor*"):
+            processor_file.unlink()
+    return broken
+
+
+@pytest.mark.parametrize(
+    ("breakage", "message"),
+    [
+        ("truncated weights", "a broken local file"),
+        ("sizes unlike the weights", "the weights do not match config.json"),
+        ("no processor files", "incomplete checkpoint"),
+    ],
+)
+def test_cli_broken_checkpoint_fails_with_one_line(checkpoint, tmp_path, breakage, message):
+    broken = _broken_checkpoint(checkpoint, tmp_path, breakage)
+    output_dir = tmp_path / "out"
+    args = [f"--policy.path={broken}", f"--dataset.repo_id={REPO_ID}", f"--dataset.root={checkpoint['dataset']}"]
+    result = run_cli([*args, f"--output_dir={output_dir}"])
+    assert result.returncode == cli.EXIT_USER_ERROR, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+    last_line = result.stderr.strip().splitlines()[-1]
+    assert last_line.startswith(f"skilldiffuser-skills: error: --policy.path={broken}: {message}")
+    assert not output_dir.exists()

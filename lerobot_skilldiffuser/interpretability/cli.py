@@ -37,8 +37,11 @@ from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.policies.factory import make_pre_post_processors
+from lerobot.processor.pipeline import ProcessorMigrationError
 from lerobot.utils.import_utils import register_third_party_plugins
+from safetensors import SafetensorError
 
+from ..load_errors import describe_load_failure, load_failure, one_line
 from ..modeling_skilldiffuser import SkillDiffuserPolicy
 from ..skill_statistics import (
     DEFAULT_STOP_WORDS,
@@ -131,11 +134,8 @@ class SkillsToolConfig:
                     policy_path, cli_overrides=parser.get_cli_overrides("policy") or []
                 )
             except (OSError, ValueError) as err:
-                if Path(policy_path).exists():
-                    problem = "not a policy checkpoint"
-                else:
-                    problem = "no such directory, and no Hub model repo of that name"
-                raise SkillsToolError(f"--policy.path={policy_path}: {problem}: {err}") from err
+                problem = "not a policy checkpoint" if Path(policy_path).exists() else describe_load_failure(err)
+                raise SkillsToolError(f"--policy.path={policy_path}: {problem}: {one_line(err)}") from err
             self.policy.pretrained_path = Path(policy_path)
         positive = {
             "batch_size": self.batch_size,
@@ -191,8 +191,15 @@ def run(cfg: SkillsToolConfig) -> dict:
         preprocessor, postprocessor = make_pre_post_processors(
             cfg.policy, pretrained_path=path, preprocessor_overrides=device_override
         )
-    except OSError as err:  # a checkpoint without its weights or processors
-        raise SkillsToolError(f"--policy.path={path}: incomplete checkpoint: {err}") from err
+    except (OSError, SafetensorError) as err:  # missing or broken weights or processors, or no access
+        problem = load_failure(err) or "incomplete checkpoint"
+        raise SkillsToolError(f"--policy.path={path}: {problem}: {one_line(err)}") from err
+    except ProcessorMigrationError as err:  # lerobot's answer to missing processor files
+        raise SkillsToolError(f"--policy.path={path}: incomplete checkpoint: {err.original_error}") from err
+    except RuntimeError as err:  # torch's load_state_dict: the weights do not fit config.json
+        raise SkillsToolError(
+            f"--policy.path={path}: the weights do not match config.json: {one_line(err)}"
+        ) from err
     dataset = open_planning_dataset(
         cfg.dataset.repo_id,
         cfg.dataset.root,

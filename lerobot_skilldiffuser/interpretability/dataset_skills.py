@@ -15,6 +15,7 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import OBS_PREFIX
 from torch.utils.data import DataLoader, Subset
 
+from ..load_errors import describe_load_failure
 from ..modeling_skilldiffuser import TASK, SkillDiffuserPolicy
 from .errors import SkillsToolError
 
@@ -43,9 +44,9 @@ def open_planning_dataset(
     """
     try:
         meta = LeRobotDatasetMetadata(repo_id, root=root, revision=revision)
-    except (OSError, ValueError) as err:  # no such local dataset or Hub repo
+    except (OSError, ValueError) as err:  # no such local dataset or Hub repo, no access, offline
         raise SkillsToolError(
-            f"--dataset.repo_id={repo_id} --dataset.root={root}: cannot open the dataset: {err}"
+            f"--dataset.repo_id={repo_id} --dataset.root={root}: cannot open the dataset: {describe_load_failure(err)}"
         ) from err
     keys = [key for key in meta.features if key.startswith(OBS_PREFIX)]
     history = [(step - n_obs_steps + 1) / meta.fps for step in range(n_obs_steps)]
