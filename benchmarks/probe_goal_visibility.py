@@ -43,6 +43,8 @@ class ProbeConfig:
     vision_backbone: str | None = None
     # The policy's `image_encoder_keypoints` to probe instead of the config's (e.g. 32).
     image_encoder_keypoints: int | None = None
+    # The policy's `image_encoder_mlp_dims` to probe instead of the config's (e.g. [256]).
+    image_encoder_mlp_dims: list[int] | None = None
     image_size: int = 32
     episodes: int = 2000
     held_out_fraction: float = 0.15
@@ -67,11 +69,8 @@ def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
 
 def make_encoder(cfg: ProbeConfig) -> nn.Module:
     policy = json.loads(cfg.policy_config.read_text())["policy"]
-    if cfg.vision_backbone is not None:
-        policy["vision_backbone"] = cfg.vision_backbone
-    if cfg.image_encoder_keypoints is not None:
-        policy["image_encoder_keypoints"] = cfg.image_encoder_keypoints
     encoder_keys = ("vision_backbone", "image_encoder_channels", "image_encoder_mlp_dims", "image_encoder_keypoints")
+    policy.update({key: getattr(cfg, key) for key in encoder_keys if getattr(cfg, key, None) is not None})
     config = SkillDiffuserConfig(
         device="cpu",
         image_size=cfg.image_size,

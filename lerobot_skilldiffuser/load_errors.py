@@ -25,6 +25,8 @@ NOT_FOUND = (
 NOT_ALLOWED = "not allowed: the repo is gated or private; accept its terms on the Hub and log in with `hf auth login`"
 UNREACHABLE = "not in the local Hugging Face cache, and the Hub cannot be reached (HF_HUB_OFFLINE=1, or no network)"
 BROKEN_FILE = "a broken local file"
+# How torch's `load_state_dict` says that weights do not fit the model built from config.json.
+STATE_DICT_MISMATCH_SIGNS = ("size mismatch", "Missing key", "Unexpected key")
 ONE_LINE_MAX_CHARS = 300  # torch lists every mismatched tensor; the first ones say enough
 
 

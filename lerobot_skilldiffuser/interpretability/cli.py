@@ -41,7 +41,7 @@ from lerobot.processor.pipeline import ProcessorMigrationError
 from lerobot.utils.import_utils import register_third_party_plugins
 from safetensors import SafetensorError
 
-from ..load_errors import describe_load_failure, load_failure, one_line
+from ..load_errors import STATE_DICT_MISMATCH_SIGNS, describe_load_failure, load_failure, one_line
 from ..modeling_skilldiffuser import SkillDiffuserPolicy
 from ..skill_statistics import (
     DEFAULT_STOP_WORDS,
@@ -196,7 +196,9 @@ def run(cfg: SkillsToolConfig) -> dict:
         raise SkillsToolError(f"--policy.path={path}: {problem}: {one_line(err)}") from err
     except ProcessorMigrationError as err:  # lerobot's answer to missing processor files
         raise SkillsToolError(f"--policy.path={path}: incomplete checkpoint: {err.original_error}") from err
-    except RuntimeError as err:  # torch's load_state_dict: the weights do not fit config.json
+    except RuntimeError as err:
+        if not any(sign in str(err) for sign in STATE_DICT_MISMATCH_SIGNS):
+            raise
         raise SkillsToolError(
             f"--policy.path={path}: the weights do not match config.json: {one_line(err)}"
         ) from err
