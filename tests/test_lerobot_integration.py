@@ -1,6 +1,8 @@
 """The policy through lerobot's own entry points: plugin discovery, lerobot-train, checkpoint reloads."""
 
 import json
+import os
+import subprocess
 import sys
 import textwrap
 
@@ -140,3 +142,24 @@ def test_resume_continues_exactly(tmp_path, text_encoder):
     assert max(differences.values()) <= 1e-5, sorted(differences.items(), key=lambda item: -item[1])[:5]
     first = load_file(tmp_path / "resumed" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors")
     assert any(not torch.equal(first[key], resumed[key]) for key in first)  # the resumed run did train
+
+
+def test_lerobot_train_on_a_dataset_without_a_camera_ends_with_our_error(tmp_path, text_encoder):
+    dataset = make_tiny_dataset(tmp_path / "dataset", episodes=2, frames=6, with_camera=False)
+    result = subprocess.run(
+        [
+            LEROBOT_TRAIN,
+            "--policy.type=skilldiffuser",
+            "--policy.push_to_hub=false",
+            "--policy.device=cpu",
+            *tiny_policy_cli_args(text_encoder),
+            *lerobot_train_args(dataset, tmp_path / "train", steps=1),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )
+    assert result.returncode != 0
+    last_line = result.stderr.strip().splitlines()[-1]
+    assert last_line.startswith("ValueError: SkillDiffuser plans from camera images") and "observation.state" in last_line

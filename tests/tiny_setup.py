@@ -89,26 +89,29 @@ def tiny_policy_cli_args(text_encoder: Path) -> list[str]:
     return args
 
 
-def make_tiny_dataset(root: Path, repo_id: str = "local/tiny", episodes: int = 4, frames: int = 10) -> Path:
-    """A LeRobotDataset v3 with a camera, a state, an action and two instructions."""
+def make_tiny_dataset(
+    root: Path, repo_id: str = "local/tiny", episodes: int = 4, frames: int = 10, with_camera: bool = True
+) -> Path:
+    """A LeRobotDataset v3 with a camera (unless not `with_camera`), a state, an action and two instructions."""
     channels, height, width = IMAGE_SHAPE
     features = {
         IMAGE_KEY: {"dtype": "image", "shape": (height, width, channels), "names": ["height", "width", "channels"]},
         "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
         "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
     }
+    if not with_camera:
+        del features[IMAGE_KEY]
     dataset = LeRobotDataset.create(repo_id=repo_id, fps=10, features=features, root=root, use_videos=False)
     rng = np.random.default_rng(0)
     for episode in range(episodes):
         for _ in range(frames):
-            dataset.add_frame(
-                {
-                    IMAGE_KEY: rng.integers(0, 256, (height, width, channels), dtype=np.uint8),
-                    "observation.state": rng.standard_normal(STATE_DIM).astype(np.float32),
-                    "action": rng.uniform(-1, 1, ACTION_DIM).astype(np.float32),
-                    "task": TASKS[episode % len(TASKS)],
-                }
-            )
+            frame = {
+                IMAGE_KEY: rng.integers(0, 256, (height, width, channels), dtype=np.uint8),
+                "observation.state": rng.standard_normal(STATE_DIM).astype(np.float32),
+                "action": rng.uniform(-1, 1, ACTION_DIM).astype(np.float32),
+                "task": TASKS[episode % len(TASKS)],
+            }
+            dataset.add_frame({key: value for key, value in frame.items() if key in features or key == "task"})
         dataset.save_episode()
     dataset.finalize()
     return root
