@@ -1,13 +1,15 @@
 """Can a frame show where reach-v3's goal is? A perception probe for the learning benchmark.
 
     python benchmarks/probe_goal_visibility.py --image_size=32
+    python benchmarks/probe_goal_visibility.py --image_size=32 --checkpoint=RUN/checkpoints/last/pretrained_model
 
 Renders the second frame of `--episodes` reach-v3 episodes (the benchmark's camera and rendering),
 trains the policy's own image encoder (sized by `--policy_config`'s policy, or `--vision_backbone`) with
 a linear read-out to regress the goal position from the frame, and prints, on held-out resets, how
 often the regressed goal lies within reach-v3's success radius of the true one, against always
 answering the mean goal. An encoder that cannot beat the mean goal here cannot steer reach from
-these frames either.
+these frames either. With `--checkpoint`, the goal is read linearly out of a trained policy's latent
+states instead: does the policy's own latent carry the goal?
 
 The second frame, after one zero action, and not the first: metaworld's reset moves the goal
 marker without recomputing the scene's kinematics, so the frame rendered right after a reset shows
@@ -24,7 +26,7 @@ import draccus
 import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
-from torch import nn
+from torch import Tensor, nn
 
 from lerobot_skilldiffuser.configuration_skilldiffuser import LOREL_CONV_BACKBONE, SkillDiffuserConfig
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
@@ -52,6 +54,10 @@ class ProbeConfig:
     batch_size: int = 64
     lr: float = 1e-3
     seed: int = 0
+    # A trained SkillDiffuser checkpoint: read the goal linearly out of its latent states instead of
+    # training a fresh encoder (ridge regression with this weight).
+    checkpoint: Path | None = None
+    ridge: float = 1e-2
 
 
 def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -82,6 +88,41 @@ def make_encoder(cfg: ProbeConfig) -> nn.Module:
     return nn.Sequential(encoder_class(config, in_channels=3), nn.Linear(config.hidden_dim, 3))
 
 
+def fresh_encoder_predictions(cfg: ProbeConfig, frames: Tensor, targets: Tensor, split: int) -> tuple[Tensor, str]:
+    """Train a fresh encoder to regress the z-scored goals (N, 3); its held-out predictions and a summary."""
+    model = make_encoder(cfg)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    for _ in range(cfg.steps):
+        batch = torch.randint(0, split, (cfg.batch_size,))
+        loss = ((model(frames[batch]) - targets[batch]) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    model.eval()
+    with torch.no_grad():
+        predictions = model(frames[split:])
+    summary = (
+        f"fresh {model[0].__class__.__name__}, {cfg.steps} steps; "
+        f"final training loss (z-scored goal, 1.0 = the mean): {loss.item():.3f}"
+    )
+    return predictions, summary
+
+
+def policy_latent_predictions(cfg: ProbeConfig, frames: Tensor, targets: Tensor, split: int) -> tuple[Tensor, str]:
+    """Ridge regression of the z-scored goals (N, 3) on a trained policy's latent states (N, D)."""
+    from bench_learning import load_policy  # the benchmark's loader, next to this script
+
+    policy, _, _ = load_policy(cfg.checkpoint, "cpu")
+    (image_key,) = policy.config.image_features
+    with torch.no_grad():
+        states = policy.model.encode_states({image_key: frames[:, None]})[:, 0]  # (N, hidden)
+        latents = policy.model.to_latent(states).double()
+    features = torch.cat([latents, torch.ones(len(latents), 1, dtype=latents.dtype)], dim=1)  # (N, D + 1)
+    gram = features[:split].T @ features[:split] + cfg.ridge * torch.eye(features.shape[1], dtype=features.dtype)
+    weights = torch.linalg.solve(gram, features[:split].T @ targets[:split].double())  # (D + 1, 3)
+    return (features[split:] @ weights).float(), f"linear read-out of {cfg.checkpoint}'s latent states"
+
+
 @draccus.wrap()
 def main(cfg: ProbeConfig) -> None:
     torch.manual_seed(cfg.seed)
@@ -90,22 +131,14 @@ def main(cfg: ProbeConfig) -> None:
     render_s = time.perf_counter() - start
     split = int((1 - cfg.held_out_fraction) * len(goals))
     mean, std = goals[:split].mean(0), goals[:split].std(0)
-    model = make_encoder(cfg)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    for _ in range(cfg.steps):
-        batch = torch.randint(0, split, (cfg.batch_size,))
-        loss = ((model(frames[batch]) - (goals[batch] - mean) / std) ** 2).mean()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    model.eval()
-    with torch.no_grad():
-        error = (model(frames[split:]) * std + mean - goals[split:]).norm(dim=1)
+    probe = fresh_encoder_predictions if cfg.checkpoint is None else policy_latent_predictions
+    predictions, summary = probe(cfg, frames, (goals - mean) / std, split)
+    error = (predictions * std + mean - goals[split:]).norm(dim=1)
     baseline = (mean - goals[split:]).norm(dim=1)
     print(
-        f"{TASK} at {cfg.image_size}x{cfg.image_size}, {model[0].__class__.__name__}, {split} training / {len(goals) - split} held-out resets, "
-        f"{cfg.steps} steps (render {render_s:.0f} s, total {time.perf_counter() - start:.0f} s)\n"
-        f"  final training loss (z-scored goal, 1.0 = the mean): {loss.item():.3f}\n"
+        f"{TASK} at {cfg.image_size}x{cfg.image_size}, {split} training / {len(goals) - split} held-out resets "
+        f"(render {render_s:.0f} s, total {time.perf_counter() - start:.0f} s)\n"
+        f"  {summary}\n"
         f"  encoder:   median error {error.median():.3f} m, within {SUCCESS_RADIUS_M} m: {(error < SUCCESS_RADIUS_M).float().mean():.1%}\n"
         f"  mean goal: median error {baseline.median():.3f} m, within {SUCCESS_RADIUS_M} m: {(baseline < SUCCESS_RADIUS_M).float().mean():.1%}"
     )
