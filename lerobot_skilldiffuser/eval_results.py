@@ -30,7 +30,7 @@ def load_success_rows(eval_info_path: Path) -> list[SuccessRow]:
             raise ValueError(f"{eval_info_path}: no `{key}` key; is it lerobot-eval's eval_info.json?")
     try:
         return _success_rows(info)
-    except (KeyError, TypeError, AttributeError, ZeroDivisionError) as err:
+    except (KeyError, TypeError, AttributeError) as err:
         raise ValueError(f"{eval_info_path}: unexpected layout ({type(err).__name__}: {err})") from err
 
 

@@ -123,9 +123,8 @@ def test_resume_continues_exactly(tmp_path, text_encoder):
     ]
 
     def train(output_dir, steps: int) -> None:
-        args = lerobot_train_args(dataset, output_dir, steps=steps)
-        args = [arg for arg in args if not arg.startswith(("--save_freq", "--batch_size"))]
-        run_command([LEROBOT_TRAIN, *common, *args, "--save_freq=2", "--batch_size=6"])  # one batch per epoch
+        # The batch is the whole dataset: one batch per epoch.
+        run_command([LEROBOT_TRAIN, *common, *lerobot_train_args(dataset, output_dir, steps, batch_size=6, save_freq=2)])
 
     train(tmp_path / "straight", steps=4)
     train(tmp_path / "resumed", steps=2)

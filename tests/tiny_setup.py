@@ -126,16 +126,22 @@ def run_command(args: list[str], env: dict | None = None, timeout: float = 300) 
 
 
 def lerobot_train_args(
-    dataset: Path, output_dir: Path, steps: int = TRAIN_STEPS, repo_id: str = "local/tiny"
+    dataset: Path,
+    output_dir: Path,
+    steps: int = TRAIN_STEPS,
+    repo_id: str = "local/tiny",
+    batch_size: int = 4,
+    save_freq: int | None = None,
 ) -> list[str]:
-    """Flags of a short CPU lerobot-train run on a small dataset, without the policy choice."""
+    """Flags of a short CPU lerobot-train run on a small dataset (one checkpoint at the end unless
+    `save_freq`), without the policy choice."""
     return [
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={dataset}",
         f"--output_dir={output_dir}",
         f"--steps={steps}",
-        f"--save_freq={steps}",
-        "--batch_size=4",
+        f"--save_freq={save_freq or steps}",
+        f"--batch_size={batch_size}",
         "--num_workers=0",
         "--wandb.enable=false",
     ]

@@ -41,7 +41,7 @@ from lerobot.processor.pipeline import ProcessorMigrationError
 from lerobot.utils.import_utils import register_third_party_plugins
 from safetensors import SafetensorError
 
-from ..load_errors import STATE_DICT_MISMATCH_SIGNS, describe_load_failure, load_failure, one_line
+from ..load_errors import STATE_DICT_MISMATCH_SIGNS, load_failure, one_line
 from ..modeling_skilldiffuser import SkillDiffuserPolicy
 from ..skill_statistics import (
     DEFAULT_STOP_WORDS,
@@ -134,7 +134,10 @@ class SkillsToolConfig:
                     policy_path, cli_overrides=parser.get_cli_overrides("policy") or []
                 )
             except (OSError, ValueError) as err:
-                problem = "not a policy checkpoint" if Path(policy_path).exists() else describe_load_failure(err)
+                if Path(policy_path).exists():
+                    problem = "not a policy checkpoint"
+                else:
+                    problem = load_failure(err) or "no such directory, and no Hub model repo of that name"
                 raise SkillsToolError(f"--policy.path={policy_path}: {problem}: {one_line(err)}") from err
             self.policy.pretrained_path = Path(policy_path)
         positive = {
