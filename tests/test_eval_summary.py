@@ -100,7 +100,12 @@ def test_a_malformed_eval_info_gives_a_card_without_results_and_a_warning(tmp_pa
     path.write_text(content)
     policy = SkillDiffuserPolicy(tiny_config(text_encoder, repo_id="someone/tiny"))
     cfg = SimpleNamespace(
-        dataset=SimpleNamespace(repo_id="local/tiny"), output_dir=tmp_path, steps=3, batch_size=4, seed=0, optimizer=None
+        dataset=SimpleNamespace(repo_id="local/tiny"),
+        output_dir=tmp_path,
+        steps=3,
+        batch_size=4,
+        seed=0,
+        optimizer=None,
     )
     with caplog.at_level(logging.WARNING, logger="lerobot_skilldiffuser.hub"):
         card = str(build_model_card(policy, cfg=cfg))

@@ -124,7 +124,8 @@ def test_resume_continues_exactly(tmp_path, text_encoder):
 
     def train(output_dir, steps: int) -> None:
         # The batch is the whole dataset: one batch per epoch.
-        run_command([LEROBOT_TRAIN, *common, *lerobot_train_args(dataset, output_dir, steps, batch_size=6, save_freq=2)])
+        args = lerobot_train_args(dataset, output_dir, steps, batch_size=6, save_freq=2)
+        run_command([LEROBOT_TRAIN, *common, *args])
 
     train(tmp_path / "straight", steps=4)
     train(tmp_path / "resumed", steps=2)
@@ -161,4 +162,5 @@ def test_lerobot_train_on_a_dataset_without_a_camera_ends_with_our_error(tmp_pat
     )
     assert result.returncode != 0
     last_line = result.stderr.strip().splitlines()[-1]
-    assert last_line.startswith("ValueError: SkillDiffuser plans from camera images") and "observation.state" in last_line
+    assert last_line.startswith("ValueError: SkillDiffuser plans from camera images")
+    assert "observation.state" in last_line
