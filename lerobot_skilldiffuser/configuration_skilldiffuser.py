@@ -10,8 +10,10 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig, DiffuserSchedulerConfig
 from lerobot.utils.constants import OBS_STATE
 
-NOISE_SCHEDULERS = ("DDPM", "DDIM")
+NOISE_SCHEDULERS = ("DDPM", "DDIM", "DPMSolver", "UniPC")
+TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
+INFERENCE_PRECISIONS = ("auto", "float32", "bfloat16")
 LOREL_CONV_BACKBONE = "lorel_conv"
 
 
@@ -26,7 +28,10 @@ class SkillDiffuserConfig(PreTrainedConfig):
     also a global condition of the planner (`condition_on_current_state`); the skill predictor has
     no dropout and dead skill codes are revived (`skill_predictor_dropout`,
     `codebook_dead_code_ratio`); the EMA copy covers every trained network; the observation
-    encoder has its own learning rate (`observation_encoder_lr`).
+    encoder has its own learning rate (`observation_encoder_lr`). Plans are sampled with 2 steps of
+    DPM-Solver++ (the paper: 200 of DDPM), which predicting the clean plan makes as good as 200
+    (`--policy.noise_scheduler_type=DDPM --policy.num_inference_steps=200
+    --policy.inference_precision=float32` is the paper's sampler).
 
     The policy works in chunks of `horizon` steps. For each chunk a skill predictor reads the
     language instruction and the last `n_obs_steps` observations, its output is snapped to one
@@ -85,13 +90,23 @@ class SkillDiffuserConfig(PreTrainedConfig):
             latent (added to the time embedding), besides fixing the plan's first state to it.
             Through it the diffusion loss trains the encoder to represent what the plan depends
             on (object and goal positions); the planned latents themselves stay detached.
-        noise_scheduler_type: "DDPM" or "DDIM" (diffusers schedulers).
+        noise_scheduler_type: The sampler of plans, a diffusers scheduler on the training betas:
+            "DDPM", "DDIM", "DPMSolver" (DPM-Solver++ 2M) or "UniPC" (2nd order). Training is
+            the same for every one (the DDPM forward process), so a checkpoint can be sampled
+            with any of them.
         num_train_timesteps: Diffusion steps of the forward process.
         beta_schedule: diffusers beta schedule ("squaredcos_cap_v2" is the cosine schedule).
         clip_sample / clip_sample_range: Clip the predicted clean latents at each denoising
             step. Latent states are squashed into (-1, 1) (tanh of a LayerNorm), so the paper's
             clip at 1 keeps them in range.
         num_inference_steps: Denoising steps at sampling time; None means num_train_timesteps.
+        timestep_spacing: Which diffusion steps a few-step sampler visits (diffusers'
+            `timestep_spacing`). "leading" starts below the last step (at 180 of 200 for 10
+            steps, at 0 for one step, so from pure noise it never sees the noise level it starts
+            at); "trailing" starts at the last step.
+        inference_precision: "float32", "bfloat16" or "auto" (bfloat16 on a CPU that multiplies it
+            natively, AVX512-BF16 or AMX; float32 elsewhere): the dtype of the sampling planner's
+            matrix products (see `fast_inference`). Training is always float32.
         prediction_type: What the planner predicts: "sample" (the clean plan), "epsilon" (the
             noise, as in the paper) or "v_prediction". Consecutive latents differ by a few
             percent of their spread; predicting the noise cannot resolve such steps.
@@ -165,12 +180,14 @@ class SkillDiffuserConfig(PreTrainedConfig):
     condition_on_current_state: bool = True
 
     # Noise scheduler.
-    noise_scheduler_type: str = "DDPM"
+    noise_scheduler_type: str = "DPMSolver"
     num_train_timesteps: int = 200
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     clip_sample_range: float = 1.0
-    num_inference_steps: int | None = None
+    num_inference_steps: int | None = 2
+    timestep_spacing: str = "trailing"
+    inference_precision: str = "auto"
     prediction_type: str = "sample"
 
     # EMA copy of the trained networks, which plans.
@@ -222,6 +239,17 @@ class SkillDiffuserConfig(PreTrainedConfig):
         if self.noise_scheduler_type not in NOISE_SCHEDULERS:
             raise ValueError(
                 f"`noise_scheduler_type` must be one of {NOISE_SCHEDULERS}. Got {self.noise_scheduler_type=}"
+            )
+        if self.timestep_spacing not in TIMESTEP_SPACINGS:
+            raise ValueError(f"`timestep_spacing` must be one of {TIMESTEP_SPACINGS}. Got {self.timestep_spacing=}")
+        if self.inference_precision not in INFERENCE_PRECISIONS:
+            raise ValueError(
+                f"`inference_precision` must be one of {INFERENCE_PRECISIONS}. Got {self.inference_precision=}"
+            )
+        if self.noise_scheduler_type in ("DPMSolver", "UniPC") and self.clip_sample and self.clip_sample_range != 1.0:
+            raise ValueError(
+                f"`noise_scheduler_type={self.noise_scheduler_type}` clips plans to [-1, 1] only: set "
+                f"`clip_sample_range=1.0` or `clip_sample=false`. Got {self.clip_sample_range=}"
             )
         if self.vision_backbone != LOREL_CONV_BACKBONE and not self.vision_backbone.startswith("resnet"):
             raise ValueError(

@@ -14,6 +14,7 @@ Where gradients flow (one backward of commitment + lambda * diffusion + inverse 
 """
 
 import copy
+import inspect
 from collections import deque
 
 import torch
@@ -26,9 +27,10 @@ from torch import Tensor, nn
 
 from .configuration_skilldiffuser import SkillDiffuserConfig
 from .diagnostics import plan_quality
+from .fast_inference import gemm_planner, resolve_precision
 from .hub import build_model_card
 from .nn_utils import evaluation_mode, make_mlp
-from .planner import SkillConditionedPlanner, make_noise_scheduler
+from .planner import SkillConditionedPlanner, make_noise_scheduler, make_sampler
 from .skills import SkillCodebook, SkillPredictor
 from .text_encoder import FrozenTextEncoder, instruction_list
 from .vision import ObservationEncoder
@@ -176,6 +178,9 @@ class SkillDiffuserModel(nn.Module):
             {name: copy.deepcopy(getattr(self, name)) for name in EMA_NETWORKS}
         ).requires_grad_(False)
         self.noise_scheduler = make_noise_scheduler(config)
+        # Built on first use from the config, and again when its settings or the EMA planner change.
+        self._sampler: tuple[tuple, object] | None = None
+        self._sampling_planner: tuple[tuple, nn.Module] | None = None
         # Optimizer steps seen by the EMA; a buffer, so that it survives checkpoints.
         self.register_buffer("planner_ema_step", torch.zeros((), dtype=torch.long))
 
@@ -343,14 +348,37 @@ class SkillDiffuserModel(nn.Module):
 
     # Planning.
 
-    def guided_prediction(self, noisy_plan: Tensor, timestep: Tensor, skill: Tensor) -> Tensor:
-        """Classifier-free guidance with the EMA planner: u + w * (c - u), shapes (B, H, D)."""
+    def sampler(self):
+        """The diffusers scheduler of `noise_scheduler_type`, reset for a new plan."""
+        config = self.config
+        key = (config.noise_scheduler_type, config.timestep_spacing)
+        if self._sampler is None or self._sampler[0] != key:
+            self._sampler = (key, make_sampler(config))
+        sampler = self._sampler[1]
+        # Also clears a multistep solver's record of the previous plan's steps.
+        sampler.set_timesteps(config.num_inference_steps or config.num_train_timesteps)
+        return sampler
+
+    def sampling_planner(self, device: torch.device) -> nn.Module:
+        """The EMA planner as it samples: a `gemm_planner` copy in the `inference_precision`.
+
+        Rebuilt when the EMA planner's weights change: a tensor's `_version` counts its in-place
+        writes, which is how both the EMA update and `load_state_dict` change them.
+        """
+        planner = self.ema["planner"]
+        dtype = resolve_precision(self.config.inference_precision, device)
+        key = (device, dtype, tuple(param._version for param in planner.parameters()))
+        if self._sampling_planner is None or self._sampling_planner[0] != key:
+            self._sampling_planner = (key, gemm_planner(planner, dtype))
+        return self._sampling_planner[1]
+
+    def guided_prediction(self, planner: nn.Module, noisy_plan: Tensor, timestep: Tensor, skill: Tensor) -> Tensor:
+        """Classifier-free guidance, u + w * (c - u), shapes (B, H, D): both branches in one batch of 2B."""
         batch_size = noisy_plan.shape[0]
-        keep = torch.cat([torch.ones(batch_size), torch.zeros(batch_size)]).to(noisy_plan.device)
+        keep = torch.ones(2 * batch_size, device=noisy_plan.device)
+        keep[batch_size:] = 0.0
         current_state = noisy_plan[:, 0].repeat(2, 1)
-        predictions = self.ema["planner"](
-            noisy_plan.repeat(2, 1, 1), timestep.repeat(2), skill.repeat(2, 1), keep, current_state
-        )
+        predictions = planner(noisy_plan.repeat(2, 1, 1), timestep.repeat(2), skill.repeat(2, 1), keep, current_state)
         conditional, unconditional = predictions.chunk(2)
         return unconditional + self.config.guidance_weight * (conditional - unconditional)
 
@@ -368,21 +396,21 @@ class SkillDiffuserModel(nn.Module):
         touching the global RNG.
         """
         batch_size, dim = current_latent.shape
-        scheduler = self.noise_scheduler
-        scheduler.set_timesteps(self.config.num_inference_steps or self.config.num_train_timesteps)
-        # 1. Start from Gaussian noise.
+        device = current_latent.device
+        sampler, planner = self.sampler(), self.sampling_planner(device)
+        # 1. Start from Gaussian noise, scaled as the sampler's first step expects (1 for these betas).
         if noise is None:
-            noise = torch.randn(
-                batch_size, self.config.horizon, dim, device=current_latent.device, generator=generator
-            )
-        plan = noise
-        for t in scheduler.timesteps:
+            noise = torch.randn(batch_size, self.config.horizon, dim, device=device, generator=generator)
+        plan = noise * sampler.init_noise_sigma
+        # The stochastic samplers draw from `generator`; UniPC draws nothing and takes no generator.
+        step_noise = {"generator": generator} if "generator" in inspect.signature(sampler.step).parameters else {}
+        for t in sampler.timesteps:
             # 2. Fix the first state to the current latent (inpainting).
             plan = torch.cat([current_latent[:, None], plan[:, 1:]], dim=1)
             # 3. Predict with classifier-free guidance and step back.
-            timestep = torch.full((batch_size,), int(t), dtype=torch.long, device=plan.device)
-            prediction = self.guided_prediction(plan, timestep, skill)
-            plan = scheduler.step(prediction, t, plan, generator=generator).prev_sample
+            timestep = torch.full((batch_size,), int(t), dtype=torch.long, device=device)
+            prediction = self.guided_prediction(planner, plan, timestep, skill)
+            plan = sampler.step(prediction, t, plan, **step_noise).prev_sample
         return torch.cat([current_latent[:, None], plan[:, 1:]], dim=1)
 
     def decode_actions(self, latent_plan: Tensor, ema: bool = False) -> Tensor:

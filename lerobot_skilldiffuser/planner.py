@@ -1,7 +1,8 @@
 """Skill-conditioned diffusion planner over latent states: a temporal U-Net and its sampler."""
 
 import torch
-from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler, UniPCMultistepScheduler
+from diffusers.schedulers.scheduling_utils import SchedulerMixin
 from einops import rearrange
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionConv1dBlock, DiffusionSinusoidalPosEmb
 from torch import Tensor, nn
@@ -9,15 +10,39 @@ from torch import Tensor, nn
 from .configuration_skilldiffuser import SkillDiffuserConfig
 
 
-def make_noise_scheduler(config: SkillDiffuserConfig) -> DDPMScheduler | DDIMScheduler:
-    scheduler_cls = DDPMScheduler if config.noise_scheduler_type == "DDPM" else DDIMScheduler
-    return scheduler_cls(
+def make_noise_scheduler(config: SkillDiffuserConfig) -> DDPMScheduler:
+    """The forward (noising) process the planner is trained on; every sampler shares its betas."""
+    return DDPMScheduler(
         num_train_timesteps=config.num_train_timesteps,
         beta_schedule=config.beta_schedule,
         clip_sample=config.clip_sample,
         clip_sample_range=config.clip_sample_range,
         prediction_type=config.prediction_type,
     )
+
+
+def make_sampler(config: SkillDiffuserConfig) -> SchedulerMixin:
+    """The diffusers scheduler that samples plans (`noise_scheduler_type`), built on the training betas.
+
+    DDPM and DDIM clip the predicted clean plan at `clip_sample_range`. DPM-Solver++ and UniPC have
+    no such clip; their dynamic thresholding at ratio 1 with a maximum of 1 is the same clip to
+    [-1, 1] (`SkillDiffuserConfig` requires that range with them).
+    """
+    common = {
+        "num_train_timesteps": config.num_train_timesteps,
+        "beta_schedule": config.beta_schedule,
+        "prediction_type": config.prediction_type,
+        "timestep_spacing": config.timestep_spacing,
+    }
+    clip = {"clip_sample": config.clip_sample, "clip_sample_range": config.clip_sample_range}
+    threshold = {"thresholding": config.clip_sample, "dynamic_thresholding_ratio": 1.0, "sample_max_value": 1.0}
+    if config.noise_scheduler_type == "DDPM":
+        return DDPMScheduler(**common, **clip)
+    if config.noise_scheduler_type == "DDIM":
+        return DDIMScheduler(**common, **clip)
+    if config.noise_scheduler_type == "DPMSolver":
+        return DPMSolverMultistepScheduler(**common, **threshold, algorithm_type="dpmsolver++", solver_order=2)
+    return UniPCMultistepScheduler(**common, **threshold, solver_order=2)
 
 
 class ResidualTemporalBlock(nn.Module):

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env, make_env_pre_post_processors
 from lerobot.envs.metaworld import TASK_DESCRIPTIONS
@@ -17,12 +18,13 @@ ROLLOUT_STEPS = 3
 TASK = "reach-v3"
 
 
-def short_rollout(env_cfg: EnvConfig, policy, preprocessor, postprocessor) -> dict:
-    vec_env = make_env(env_cfg, n_envs=1)[TASK][0]
+def short_rollout(env_cfg: EnvConfig, policy, preprocessor, postprocessor, n_envs: int = 1) -> dict:
+    vec_env = make_env(env_cfg, n_envs=n_envs)[TASK][0]
     vec_env.set_attr("_max_episode_steps", ROLLOUT_STEPS)
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg, policy.config)
     try:
-        return rollout(vec_env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor, seeds=[0])
+        seeds = list(range(n_envs))
+        return rollout(vec_env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor, seeds=seeds)
     finally:
         vec_env.close()
 
@@ -41,6 +43,17 @@ def test_mt10_env_feeds_the_paper_instruction(text_encoder):
     episode = short_rollout(env_cfg, policy, preprocessor, postprocessor)
     assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)
     assert set(policy.model.text_encoder._cache) == {PAPER_INSTRUCTIONS[TASK]}
+
+
+def test_batched_evaluation_plans_for_each_mt10_env(text_encoder):
+    """`lerobot-eval --eval.batch_size=3`: three vectorized envs, one plan per env in one batch."""
+    policy, preprocessor, postprocessor = untrained_env_policy(text_encoder, image_size=32, state_dim=4, action_dim=4)
+    env_cfg = EnvConfig.get_choice_class("mt10")(task=TASK, image_size=32)
+    episode = short_rollout(env_cfg, policy, preprocessor, postprocessor, n_envs=3)
+    assert episode["action"].shape == (3, ROLLOUT_STEPS, 4)
+    first_actions = episode["action"][:, 0]  # each env reset from its own seed: its own plan
+    assert not torch.allclose(first_actions[0], first_actions[1])
+    assert not torch.allclose(first_actions[1], first_actions[2])
 
 
 def test_mt10_env_frames_match_the_converter():

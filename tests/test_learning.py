@@ -26,8 +26,6 @@ LEARNING_OVERRIDES = {
     **TINY_POLICY_OVERRIDES,
     "image_size": SIZE,
     "num_train_timesteps": 50,
-    "noise_scheduler_type": "DDIM",
-    "num_inference_steps": 10,
     "prediction_type": "sample",
     "condition_on_current_state": True,
     "skill_predictor_dropout": 0.0,

@@ -103,7 +103,7 @@ def test_eval_time_overrides_reach_the_loaded_policy(trained):
     config = PreTrainedConfig.from_pretrained(trained["checkpoint"], cli_overrides=overrides)
     policy = SkillDiffuserPolicy.from_pretrained(trained["checkpoint"], config=config)
     assert policy.model.config.guidance_weight == 1.8
-    assert isinstance(policy.model.noise_scheduler, DDIMScheduler)
+    assert isinstance(policy.model.sampler(), DDIMScheduler)
     assert policy.model.config.num_inference_steps == 5
 
 

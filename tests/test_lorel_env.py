@@ -9,6 +9,7 @@ import sys
 import mujoco
 import numpy as np
 import pytest
+import torch
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env_pre_post_processors
 from lerobot.scripts.lerobot_eval import rollout
@@ -307,17 +308,22 @@ def test_create_envs_makes_one_lerobot_task_per_instruction():
                 vec_env.close()
 
 
-def test_lerobot_rollout_runs_a_tiny_skilldiffuser_on_lorel(text_encoder):
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_lerobot_rollout_runs_a_tiny_skilldiffuser_on_lorel(text_encoder, n_envs):
+    """n_envs > 1 is `lerobot-eval --eval.batch_size=N`: vectorized envs planned for in one batch."""
     policy, preprocessor, postprocessor = untrained_env_policy(text_encoder, 64, 15, 5)
     env_cfg = LorelEnvConfig(task="open drawer", episode_length=3, fast_rendering=True)
-    vec_env = env_cfg.create_envs(n_envs=1)["seen"][0]
+    vec_env = env_cfg.create_envs(n_envs=n_envs)["seen"][0]
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg, policy.config)
+    processors = (env_preprocessor, env_postprocessor, preprocessor, postprocessor)
     try:
-        episode = rollout(vec_env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor, seeds=[0])
+        episode = rollout(vec_env, policy, *processors, seeds=list(range(n_envs)))
     finally:
         vec_env.close()
-    assert episode["action"].shape == (1, 3, 5)
-    assert episode["success"].shape == (1, 3)
+    assert episode["action"].shape == (n_envs, 3, 5)
+    assert episode["success"].shape == (n_envs, 3)
+    if n_envs > 1:  # each env reset from its own seed: its own plan
+        assert not torch.allclose(episode["action"][0, 0], episode["action"][1, 0])
 
 
 def test_lerobot_eval_writes_per_instruction_and_per_suite_results(tmp_path, text_encoder):

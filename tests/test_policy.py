@@ -238,10 +238,10 @@ def test_guidance_weight_one_equals_conditional_prediction(text_encoder):
     planner = model.ema["planner"]
     conditional = planner(plan, timestep, skill, torch.ones(BATCH), plan[:, 0])
     unconditional = planner(plan, timestep, skill, torch.zeros(BATCH), plan[:, 0])
-    torch.testing.assert_close(model.guided_prediction(plan, timestep, skill), conditional)
+    torch.testing.assert_close(model.guided_prediction(planner, plan, timestep, skill), conditional)
     assert not torch.allclose(conditional, unconditional)
     model.config.guidance_weight = 2.0
-    torch.testing.assert_close(model.guided_prediction(plan, timestep, skill), 2 * conditional - unconditional)
+    torch.testing.assert_close(model.guided_prediction(planner, plan, timestep, skill), 2 * conditional - unconditional)
 
 
 @pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
@@ -323,15 +323,18 @@ def test_the_planner_denoises_detached_latents_with_the_state_condition_attached
     assert current_state.requires_grad  # the state condition trains the encoder
 
 
-def test_every_denoising_step_sees_the_current_latent_as_the_first_state(policy):
+@pytest.mark.parametrize(("scheduler", "steps"), [("DDPM", None), ("DPMSolver", 2)])
+def test_every_denoising_step_sees_the_current_latent_as_the_first_state(text_encoder, scheduler, steps):
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, noise_scheduler_type=scheduler, num_inference_steps=steps))
     config = policy.config
     current_latent = torch.randn(2, config.hidden_dim)
     skill = torch.randn(2, config.hidden_dim)
     first_states = []
-    policy.model.ema["planner"].register_forward_pre_hook(lambda module, args: first_states.append(args[0][:, 0]))
     policy.eval()
+    sampling_planner = policy.model.sampling_planner(current_latent.device)
+    sampling_planner.register_forward_pre_hook(lambda module, args: first_states.append(args[0][:, 0]))
     plan = policy.model.sample_plan(current_latent, skill)
-    assert len(first_states) == config.num_train_timesteps  # no num_inference_steps: every step
+    assert len(first_states) == (steps or config.num_train_timesteps)  # None: every training step
     for first_state in first_states:  # the conditional and unconditional halves of each guided step
         assert torch.equal(first_state, current_latent.repeat(2, 1))
     assert torch.equal(plan[:, 0], current_latent)

@@ -12,8 +12,7 @@ Examples:
 skilldiffuser-skills --policy.path=outputs/skilldiffuser/checkpoints/005000/pretrained_model \
     --dataset.repo_id=me/lorel_sawyer --dataset.root=datasets/lorel_sawyer --output_dir=outputs/skills
 skilldiffuser-skills --policy.path=me/skilldiffuser_mt10 --dataset.repo_id=me/mt10 --max_episodes=200 \
-    --output_dir=outputs/skills_mt10 --env.type=metaworld --env.task=drawer-open-v3 --rollout_skills=0,4,11 \
-    --policy.noise_scheduler_type=DDIM --policy.num_inference_steps=10
+    --output_dir=outputs/skills_mt10 --env.type=metaworld --env.task=drawer-open-v3 --rollout_skills=0,4,11
 skilldiffuser-skills --help
 ```
 

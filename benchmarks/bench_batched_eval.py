@@ -1,0 +1,90 @@
+"""Batched evaluation: ms per action per env as lerobot-eval's `--eval.batch_size` grows.
+
+    MUJOCO_GL=egl python benchmarks/bench_batched_eval.py --checkpoint=DIR [--task=reach-v3]
+        [--batch_sizes=1,4,8] [--episode_length=100] [--threads=2] [--async_envs]
+
+For each batch size N, builds the `mt10` env as lerobot-eval does (N vectorized copies of one
+task, synchronous unless `--async_envs`), loads the checkpoint with its processors and runs
+lerobot-eval's own `rollout` once. Every env of the batch steps until the last one is done, so the
+cost per action per env is the rollout's wall time over N times its steps (env stepping and
+rendering, pre/post-processing and planning all included). The ratio is against N = 1, measured in
+this run. The checkpoint plans with its own saved inference settings.
+"""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_learning import load_policy  # noqa: E402
+
+from lerobot_skilldiffuser.envs.gl import default_to_headless_gl  # noqa: E402
+
+
+def rollout_cost(checkpoint: Path, task: str, batch_size: int, episode_length: int, async_envs: bool) -> tuple:
+    """(ms per action per env, steps, successes) of one lerobot `rollout` over `batch_size` envs."""
+    from lerobot.envs.factory import make_env_pre_post_processors
+    from lerobot.scripts.lerobot_eval import rollout
+
+    from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
+
+    policy, preprocessor, postprocessor = load_policy(checkpoint, "cpu")
+    image_size = policy.config.image_features[next(iter(policy.config.image_features))].shape[-1]
+    env_cfg = MT10EnvConfig(task=task, image_size=image_size, episode_length=episode_length)
+    env = env_cfg.create_envs(n_envs=batch_size, use_async_envs=async_envs)[task][0]
+    env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    try:
+        env.reset(seed=list(range(batch_size)))  # the renderers are made on the first frames: not timed
+        start = time.perf_counter()
+        with torch.inference_mode():
+            data = rollout(
+                env,
+                policy,
+                env_preprocessor,
+                env_postprocessor,
+                preprocessor,
+                postprocessor,
+                seeds=list(range(batch_size)),
+            )
+        seconds = time.perf_counter() - start
+    finally:
+        env.close()
+    steps = data["action"].shape[1]
+    successes = int(data["success"].any(dim=1).sum())
+    return 1000 * seconds / (batch_size * steps), steps, successes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model directory")
+    parser.add_argument("--task", default="reach-v3")
+    parser.add_argument("--batch_sizes", default="1,4,8")
+    parser.add_argument("--episode_length", type=int, default=100)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--async_envs", action="store_true")
+    args = parser.parse_args()
+    default_to_headless_gl()
+    torch.set_num_threads(args.threads)
+
+    print(
+        f"{args.task}, episodes cut at {args.episode_length} steps, {args.threads} torch threads, "
+        f"{'async' if args.async_envs else 'sync'} vector envs"
+    )
+    print("| batch size N | ms per action per env | vs N = 1 | steps | successes |")
+    print("|---|---|---|---|---|")
+    reference = None
+    for batch_size in (int(n) for n in args.batch_sizes.split(",")):
+        cost, steps, successes = rollout_cost(
+            args.checkpoint, args.task, batch_size, args.episode_length, args.async_envs
+        )
+        reference = reference or cost
+        print(
+            f"| {batch_size} | {cost:.1f} | {cost / reference:.2f}x | {steps} | {successes}/{batch_size} |", flush=True
+        )
+
+
+if __name__ == "__main__":
+    main()
