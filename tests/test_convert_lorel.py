@@ -388,6 +388,28 @@ def test_malformed_input_fails_with_one_line(tmp_path, capsys, case):
 
 
 @pytest.mark.parametrize(
+    ("damage", "file_name", "fragment"),
+    [
+        ("truncated HDF5", HDF5, "not a readable HDF5 file"),
+        ("empty labels file", CSV, "not a readable CSV file (No columns to parse from file)"),
+    ],
+)
+def test_damaged_file_fails_with_one_line(tmp_path, capsys, damage, file_name, fragment):
+    write_hdf5(tmp_path / HDF5, valid_arrays())
+    valid_labels().to_csv(tmp_path / CSV, index=False)
+    damaged = tmp_path / file_name
+    damaged.write_bytes(damaged.read_bytes()[: damaged.stat().st_size // 2] if damage == "truncated HDF5" else b"")
+    root = tmp_path / "out"
+    args = ["lorel", f"--hdf5={tmp_path / HDF5}", f"--labels={tmp_path / CSV}", f"--repo_id={REPO_ID}"]
+
+    assert main([*args, f"--root={root}"]) == EXIT_USER_ERROR
+
+    line = _assert_one_line_error(capsys, fragment)
+    assert f"{damaged}" in line
+    assert not root.exists() and not list(tmp_path.glob(".out.incomplete-*"))
+
+
+@pytest.mark.parametrize(
     ("option", "fragment"),
     [
         ("--hdf5", "missing.hdf5: no such file (--hdf5)"),

@@ -466,6 +466,40 @@ def test_cli_bad_policy_path_fails_with_one_line(tmp_path):
     assert not output_dir.exists()
 
 
+@pytest.mark.parametrize(
+    ("dataset_kind", "message"),
+    [
+        ("no camera", "the dataset has no ['observation.image'], which the policy reads"),
+        ("empty instruction", "SkillDiffuser needs a non-empty language instruction (`task`)"),
+    ],
+)
+def test_cli_unusable_dataset_fails_with_one_line(checkpoint, tmp_path, dataset_kind, message):
+    options = {"no camera": {"with_camera": False}, "empty instruction": {"tasks": ("",)}}[dataset_kind]
+    dataset = make_tiny_dataset(tmp_path / "dataset", episodes=2, frames=4, **options)
+    output_dir = tmp_path / "out"
+    args = [f"--policy.path={checkpoint['checkpoint']}", f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset}"]
+    result = run_cli([*args, "--dataset.video_backend=pyav", "--num_workers=0", f"--output_dir={output_dir}"])
+    assert result.returncode == cli.EXIT_USER_ERROR, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+    last_line = result.stderr.strip().splitlines()[-1]
+    assert last_line.startswith("skilldiffuser-skills: error: ") and message in last_line, last_line
+    assert not output_dir.exists()
+
+
+def test_cli_checkpoint_of_another_policy_type_fails_with_one_line(tmp_path):
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    other = tmp_path / "diffusion_checkpoint"
+    DiffusionConfig(device="cpu").save_pretrained(other)
+    output_dir = tmp_path / "out"
+    result = run_cli([f"--policy.path={other}", f"--dataset.repo_id={REPO_ID}", f"--output_dir={output_dir}"])
+    assert result.returncode == cli.EXIT_USER_ERROR, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+    last_line = result.stderr.strip().splitlines()[-1]
+    assert last_line == f"skilldiffuser-skills: error: --policy.path={other} is a 'diffusion' policy, not 'skilldiffuser'"
+    assert not output_dir.exists()
+
+
 def _broken_checkpoint(checkpoint: dict, tmp_path: Path, breakage: str) -> Path:
     broken = tmp_path / "broken_checkpoint"
     shutil.copytree(checkpoint["checkpoint"], broken)

@@ -90,9 +90,14 @@ def tiny_policy_cli_args(text_encoder: Path) -> list[str]:
 
 
 def make_tiny_dataset(
-    root: Path, repo_id: str = "local/tiny", episodes: int = 4, frames: int = 10, with_camera: bool = True
+    root: Path,
+    repo_id: str = "local/tiny",
+    episodes: int = 4,
+    frames: int = 10,
+    with_camera: bool = True,
+    tasks: tuple[str, ...] = TASKS,
 ) -> Path:
-    """A LeRobotDataset v3 with a camera (unless not `with_camera`), a state, an action and two instructions."""
+    """A LeRobotDataset v3 with a camera (unless not `with_camera`), a state, an action and `tasks` in turn."""
     channels, height, width = IMAGE_SHAPE
     features = {
         IMAGE_KEY: {"dtype": "image", "shape": (height, width, channels), "names": ["height", "width", "channels"]},
@@ -109,7 +114,7 @@ def make_tiny_dataset(
                 IMAGE_KEY: rng.integers(0, 256, (height, width, channels), dtype=np.uint8),
                 "observation.state": rng.standard_normal(STATE_DIM).astype(np.float32),
                 "action": rng.uniform(-1, 1, ACTION_DIM).astype(np.float32),
-                "task": TASKS[episode % len(TASKS)],
+                "task": tasks[episode % len(tasks)],
             }
             dataset.add_frame({key: value for key, value in frame.items() if key in features or key == "task"})
         dataset.save_episode()

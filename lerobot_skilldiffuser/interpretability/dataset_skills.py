@@ -94,7 +94,10 @@ def predict_dataset_skills(
     episodes: dict[int, EpisodeSkills] = {}
     for batch in planning_batches(dataset, policy.config.replan_every, batch_size, num_workers):
         # The preprocessor renames and normalizes as in training; histories are already batched.
-        processed = preprocessor({**{key: batch[key] for key in observation_keys}, TASK: batch[TASK]})
+        try:
+            processed = preprocessor({**{key: batch[key] for key in observation_keys}, TASK: batch[TASK]})
+        except ValueError as err:  # the instruction check: a sample without a usable `task`
+            raise SkillsToolError(f"episodes {sorted(set(batch['episode_index'].tolist()))}: {err}") from err
         missing = [key for key in needed if key not in processed]
         if missing:
             raise SkillsToolError(
