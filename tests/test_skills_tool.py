@@ -496,7 +496,8 @@ def test_cli_checkpoint_of_another_policy_type_fails_with_one_line(tmp_path):
     assert result.returncode == cli.EXIT_USER_ERROR, result.stderr[-2000:]
     assert "Traceback" not in result.stderr
     last_line = result.stderr.strip().splitlines()[-1]
-    assert last_line == f"skilldiffuser-skills: error: --policy.path={other} is a 'diffusion' policy, not 'skilldiffuser'"
+    expected = f"--policy.path={other} is a 'diffusion' policy, not 'skilldiffuser'"
+    assert last_line == f"skilldiffuser-skills: error: {expected}"
     assert not output_dir.exists()
 
 
