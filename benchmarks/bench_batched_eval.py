@@ -1,14 +1,15 @@
 """Batched evaluation: ms per action per env as lerobot-eval's `--eval.batch_size` grows.
 
     MUJOCO_GL=egl python benchmarks/bench_batched_eval.py --checkpoint=DIR [--task=reach-v3]
-        [--batch_sizes=1,4,8] [--episode_length=100] [--threads=2] [--async_envs]
+        [--batch_sizes=1,4,8] [--episode_length=100] [--threads=2] [--async_envs] [--default_sampler]
 
 For each batch size N, builds the `mt10` env as lerobot-eval does (N vectorized copies of one
 task, synchronous unless `--async_envs`), loads the checkpoint with its processors and runs
 lerobot-eval's own `rollout` once. Every env of the batch steps until the last one is done, so the
 cost per action per env is the rollout's wall time over N times its steps (env stepping and
 rendering, pre/post-processing and planning all included). The ratio is against N = 1, measured in
-this run. The checkpoint plans with its own saved inference settings.
+this run. The checkpoint plans with its own saved sampler, or with `--default_sampler` with the
+policy's current defaults (`SAMPLING_FIELDS`).
 """
 
 import argparse
@@ -21,10 +22,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_learning import load_policy  # noqa: E402
 
+from lerobot_skilldiffuser.configuration_skilldiffuser import SAMPLING_FIELDS, SkillDiffuserConfig  # noqa: E402
 from lerobot_skilldiffuser.envs.gl import default_to_headless_gl  # noqa: E402
 
 
-def rollout_cost(checkpoint: Path, task: str, batch_size: int, episode_length: int, async_envs: bool) -> tuple:
+def rollout_cost(
+    checkpoint: Path, task: str, batch_size: int, episode_length: int, async_envs: bool, default_sampler: bool
+) -> tuple:
     """(ms per action per env, steps, successes) of one lerobot `rollout` over `batch_size` envs."""
     from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.scripts.lerobot_eval import rollout
@@ -32,6 +36,10 @@ def rollout_cost(checkpoint: Path, task: str, batch_size: int, episode_length: i
     from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
 
     policy, preprocessor, postprocessor = load_policy(checkpoint, "cpu")
+    if default_sampler:
+        defaults = SkillDiffuserConfig()
+        for field in SAMPLING_FIELDS:
+            setattr(policy.config, field, getattr(defaults, field))
     image_size = policy.config.image_features[next(iter(policy.config.image_features))].shape[-1]
     env_cfg = MT10EnvConfig(task=task, image_size=image_size, episode_length=episode_length)
     env = env_cfg.create_envs(n_envs=batch_size, use_async_envs=async_envs)[task][0]
@@ -65,6 +73,7 @@ def main() -> None:
     parser.add_argument("--episode_length", type=int, default=100)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--async_envs", action="store_true")
+    parser.add_argument("--default_sampler", action="store_true", help="sample with the policy's defaults")
     args = parser.parse_args()
     default_to_headless_gl()
     torch.set_num_threads(args.threads)
@@ -78,7 +87,7 @@ def main() -> None:
     reference = None
     for batch_size in (int(n) for n in args.batch_sizes.split(",")):
         cost, steps, successes = rollout_cost(
-            args.checkpoint, args.task, batch_size, args.episode_length, args.async_envs
+            args.checkpoint, args.task, batch_size, args.episode_length, args.async_envs, args.default_sampler
         )
         reference = reference or cost
         print(

@@ -5,8 +5,9 @@
 Prints the parameter count (compare: about 60 M reported) and the time of one training step
 (forward + backward + Adam step), then one table of `select_action` cost, batch 1, with the
 pre- and post-processors: for the policy's default inference settings, for the paper's DDPM-200
-and for each fast variant, and for lerobot's diffusion policy at its defaults, all timed in this
-run. "ms per action" is the mean over `--cycles` whole replanning cycles (a plan, then the queued
+and for each fast variant, for DDPM-200 and DDIM-10 with torch's own convolutions (the sampling path
+before `lerobot_skilldiffuser.fast_inference`), and for lerobot's diffusion policy at its defaults,
+all timed in this run. "ms per action" is the mean over `--cycles` whole replanning cycles (a plan, then the queued
 actions), after one warm-up cycle; "ms per plan" is the median of the calls that planned.
 
 The frozen text encoder is the offline-packaged all-MiniLM-L6-v2 (not counted: it is not part of
@@ -20,7 +21,8 @@ its cost are the same).
 import argparse
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -28,7 +30,7 @@ from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.diffusion.processor_diffusion import make_diffusion_pre_post_processors
 
-from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
+from lerobot_skilldiffuser.configuration_skilldiffuser import SAMPLING_FIELDS, SkillDiffuserConfig
 from lerobot_skilldiffuser.fast_inference import native_cpu_bfloat16
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
@@ -134,6 +136,17 @@ def action_cost(policy, preprocessor, postprocessor, cycle: int, cycles: int) ->
     return 1000 * statistics.mean(timed), 1000 * statistics.median(timed[::cycle])
 
 
+@contextmanager
+def torch_convolutions(policy: SkillDiffuserPolicy) -> Iterator[None]:
+    """Sample with the EMA planner itself (torch's Conv1d, float32), as before `fast_inference`:
+    the same-run baseline of that change. Benchmark-only: the policy has no such setting."""
+    policy.model.sampling_planner = lambda device: policy.model.ema["planner"]
+    try:
+        yield
+    finally:
+        del policy.model.sampling_planner  # back to the class's method
+
+
 def time_training_step(policy: SkillDiffuserPolicy, batch_size: int, repeats: int) -> float:
     config = policy.config
     frames = config.n_obs_steps + config.horizon - 1
@@ -186,23 +199,21 @@ def main() -> None:
     stats = statistics_for({**config.input_features, **config.output_features})
     preprocessor, postprocessor = make_skilldiffuser_pre_post_processors(config, stats)
     policy.eval()
-    defaults = {
-        "noise_scheduler_type": config.noise_scheduler_type,
-        "num_inference_steps": config.num_inference_steps,
-        "timestep_spacing": config.timestep_spacing,
-        "inference_precision": config.inference_precision,
-    }
+    defaults = {field: getattr(config, field) for field in SAMPLING_FIELDS}
     default_label = "default: " + ", ".join(f"{value}" for value in defaults.values())
     rows = []
-    for label, overrides in [(default_label, defaults), ("DDPM-200, float32 (paper)", PAPER_DDPM), *FAST_VARIANTS]:
+    settings = [(default_label, defaults), ("DDPM-200, float32 (paper)", PAPER_DDPM), *FAST_VARIANTS]
+    for label, overrides in settings:
         for field, value in overrides.items():
             setattr(policy.config, field, value)
-        rows.append(
-            (
-                f"SkillDiffuser {label}",
-                *action_cost(policy, preprocessor, postprocessor, config.replan_every, args.cycles),
-            )
-        )
+        cost = action_cost(policy, preprocessor, postprocessor, config.replan_every, args.cycles)
+        rows.append((f"SkillDiffuser {label}", *cost))
+    for label, overrides in [("DDPM-200, float32 (paper)", PAPER_DDPM), FAST_VARIANTS[0]]:
+        for field, value in overrides.items():
+            setattr(policy.config, field, value)
+        with torch_convolutions(policy):
+            cost = action_cost(policy, preprocessor, postprocessor, config.replan_every, args.cycles)
+        rows.append((f"SkillDiffuser {label}, torch convolutions (before `fast_inference`)", *cost))
 
     diffusion = lerobot_diffusion_policy().eval()
     dp_stats = statistics_for({**diffusion.config.input_features, **diffusion.config.output_features})

@@ -22,6 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_learning import load_policy  # noqa: E402
 
+from lerobot_skilldiffuser.configuration_skilldiffuser import SAMPLING_FIELDS  # noqa: E402
 from lerobot_skilldiffuser.diagnostics import dataset_plan_quality  # noqa: E402
 
 DEFAULT_SETTINGS = (
@@ -31,13 +32,11 @@ DEFAULT_SETTINGS = (
 
 
 def parse_setting(text: str) -> dict:
+    """SCHEDULER:STEPS:SPACING[:PRECISION] -> values of SAMPLING_FIELDS."""
     scheduler, steps, spacing, *precision = text.split(":")
-    return {
-        "noise_scheduler_type": scheduler,
-        "num_inference_steps": int(steps),
-        "timestep_spacing": spacing,
-        "inference_precision": precision[0] if precision else "auto",
-    }
+    return dict(
+        zip(SAMPLING_FIELDS, (scheduler, int(steps), spacing, precision[0] if precision else "auto"), strict=True)
+    )
 
 
 def plan_seconds(policy, repeats: int = 7) -> float:

@@ -14,6 +14,8 @@ NOISE_SCHEDULERS = ("DDPM", "DDIM", "DPMSolver", "UniPC")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 INFERENCE_PRECISIONS = ("auto", "float32", "bfloat16")
+# The fields that choose how plans are sampled; none of them changes training.
+SAMPLING_FIELDS = ("noise_scheduler_type", "num_inference_steps", "timestep_spacing", "inference_precision")
 LOREL_CONV_BACKBONE = "lorel_conv"
 
 
