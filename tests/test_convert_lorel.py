@@ -441,9 +441,11 @@ def test_existing_root_needs_overwrite(tmp_path, capsys):
     files = write_lorel_files(tmp_path, {"Text Description": LABELS}, steps=2, height=4, width=4)
     root = tmp_path / "out"
     assert main(lorel_args(files, root)) == 0
+    before = {path: path.read_bytes() for path in sorted(root.rglob("*")) if path.is_file()}
 
     assert main(lorel_args(files, root, "--keep_all_labels")) == EXIT_USER_ERROR
     _assert_one_line_error(capsys, "already exists; pass --overwrite to replace it")
+    assert {path: path.read_bytes() for path in sorted(root.rglob("*")) if path.is_file()} == before  # untouched
     assert LeRobotDataset(REPO_ID, root=root).meta.total_episodes == len(KEPT)
 
     assert main(lorel_args(files, root, "--keep_all_labels", "--overwrite")) == 0

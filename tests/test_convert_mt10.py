@@ -178,6 +178,9 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
         ("--tasks=reach-v3,fly-v3", "--tasks=reach-v3,fly-v3: unknown MT10 task(s) ['fly-v3']"),
         ("--max_episode_steps=501", "--max_episode_steps=501: metaworld allows at most 500"),
         ("--image_size=0", "--image_size=0: expected a positive integer"),
+        ("--episodes_per_task=0", "--episodes_per_task=0: expected a positive integer"),
+        ("--episodes_per_task=-3", "--episodes_per_task=-3: expected a positive integer"),
+        ("--workers=0", "--workers=0: expected a positive integer"),
     ],
 )
 def test_mt10_bad_options_fail_with_one_line(tmp_path, capsys, option, fragment):
