@@ -78,7 +78,7 @@ class GemmConv1d(nn.Module):
 def gemm_planner(planner: nn.Module, dtype: torch.dtype) -> nn.Module:
     """A frozen copy of `planner` whose `nn.Conv1d` layers are `GemmConv1d` in `dtype`."""
     fast = copy.deepcopy(planner).requires_grad_(False).eval()
-    for name, module in list(fast.named_modules()):
+    for module in list(fast.modules()):
         for child_name, child in module.named_children():
             if type(child) is nn.Conv1d:
                 setattr(module, child_name, GemmConv1d(child, dtype))

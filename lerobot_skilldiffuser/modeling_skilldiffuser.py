@@ -19,6 +19,7 @@ from collections import deque
 
 import torch
 import torch.nn.functional as F  # noqa: N812
+from diffusers.schedulers.scheduling_utils import SchedulerMixin
 from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
@@ -179,7 +180,7 @@ class SkillDiffuserModel(nn.Module):
         ).requires_grad_(False)
         self.noise_scheduler = make_noise_scheduler(config)
         # Built on first use from the config, and again when its settings or the EMA planner change.
-        self._sampler: tuple[tuple, object] | None = None
+        self._sampler: tuple[tuple, SchedulerMixin] | None = None
         self._sampling_planner: tuple[tuple, nn.Module] | None = None
         # Optimizer steps seen by the EMA; a buffer, so that it survives checkpoints.
         self.register_buffer("planner_ema_step", torch.zeros((), dtype=torch.long))
@@ -348,7 +349,7 @@ class SkillDiffuserModel(nn.Module):
 
     # Planning.
 
-    def sampler(self):
+    def sampler(self) -> SchedulerMixin:
         """The diffusers scheduler of `noise_scheduler_type`, reset for a new plan."""
         config = self.config
         key = (config.noise_scheduler_type, config.timestep_spacing)
