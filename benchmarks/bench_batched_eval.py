@@ -15,6 +15,8 @@ policy's current defaults (`SAMPLING_FIELDS`).
 import argparse
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
 import torch
@@ -27,7 +29,13 @@ from lerobot_skilldiffuser.envs.gl import default_to_headless_gl  # noqa: E402
 
 
 def rollout_cost(
-    checkpoint: Path, task: str, batch_size: int, episode_length: int, async_envs: bool, default_sampler: bool
+    checkpoint: Path,
+    task: str,
+    batch_size: int,
+    episode_length: int,
+    async_envs: bool,
+    default_sampler: bool,
+    threads: int,
 ) -> tuple:
     """(ms per action per env, steps, successes) of one lerobot `rollout` over `batch_size` envs."""
     from lerobot.envs.factory import make_env_pre_post_processors
@@ -35,6 +43,7 @@ def rollout_cost(
 
     from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
 
+    torch.set_num_threads(threads)
     policy, preprocessor, postprocessor = load_policy(checkpoint, "cpu")
     if default_sampler:
         defaults = SkillDiffuserConfig()
@@ -75,8 +84,7 @@ def main() -> None:
     parser.add_argument("--async_envs", action="store_true")
     parser.add_argument("--default_sampler", action="store_true", help="sample with the policy's defaults")
     args = parser.parse_args()
-    default_to_headless_gl()
-    torch.set_num_threads(args.threads)
+    default_to_headless_gl()  # in os.environ, so the spawned processes below inherit it
 
     print(
         f"{args.task}, episodes cut at {args.episode_length} steps, {args.threads} torch threads, "
@@ -86,9 +94,19 @@ def main() -> None:
     print("|---|---|---|---|---|")
     reference = None
     for batch_size in (int(n) for n in args.batch_sizes.split(",")):
-        cost, steps, successes = rollout_cost(
-            args.checkpoint, args.task, batch_size, args.episode_length, args.async_envs, args.default_sampler
-        )
+        # A fresh process per batch size: forking async env workers from a process that has
+        # already rendered (an EGL context) deadlocks them, and each N should start cold anyway.
+        with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+            cost, steps, successes = pool.submit(
+                rollout_cost,
+                args.checkpoint,
+                args.task,
+                batch_size,
+                args.episode_length,
+                args.async_envs,
+                args.default_sampler,
+                args.threads,
+            ).result()
         reference = reference or cost
         print(
             f"| {batch_size} | {cost:.1f} | {cost / reference:.2f}x | {steps} | {successes}/{batch_size} |", flush=True
