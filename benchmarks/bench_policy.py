@@ -22,7 +22,7 @@ import argparse
 import statistics
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -201,19 +201,19 @@ def main() -> None:
     policy.eval()
     defaults = {field: getattr(config, field) for field in SAMPLING_FIELDS}
     default_label = "default: " + ", ".join(f"{value}" for value in defaults.values())
-    rows = []
+
+    def sampler_row(label: str, overrides: dict, torch_convs: bool = False) -> tuple[str, float, float]:
+        for field, value in overrides.items():
+            setattr(policy.config, field, value)
+        with torch_convolutions(policy) if torch_convs else nullcontext():
+            return (label, *action_cost(policy, preprocessor, postprocessor, config.replan_every, args.cycles))
+
     settings = [(default_label, defaults), ("DDPM-200, float32 (paper)", PAPER_DDPM), *FAST_VARIANTS]
-    for label, overrides in settings:
-        for field, value in overrides.items():
-            setattr(policy.config, field, value)
-        cost = action_cost(policy, preprocessor, postprocessor, config.replan_every, args.cycles)
-        rows.append((f"SkillDiffuser {label}", *cost))
-    for label, overrides in [("DDPM-200, float32 (paper)", PAPER_DDPM), FAST_VARIANTS[0]]:
-        for field, value in overrides.items():
-            setattr(policy.config, field, value)
-        with torch_convolutions(policy):
-            cost = action_cost(policy, preprocessor, postprocessor, config.replan_every, args.cycles)
-        rows.append((f"SkillDiffuser {label}, torch convolutions (before `fast_inference`)", *cost))
+    rows = [sampler_row(f"SkillDiffuser {label}", overrides) for label, overrides in settings]
+    rows += [
+        sampler_row(f"SkillDiffuser {label}, torch convolutions (before `fast_inference`)", overrides, True)
+        for label, overrides in [("DDPM-200, float32 (paper)", PAPER_DDPM), FAST_VARIANTS[0]]
+    ]
 
     diffusion = lerobot_diffusion_policy().eval()
     dp_stats = statistics_for({**diffusion.config.input_features, **diffusion.config.output_features})

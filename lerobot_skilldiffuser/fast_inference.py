@@ -4,9 +4,9 @@ The temporal U-Net convolves over a planning horizon of a few steps (8 at the pa
 its deepest level) with up to 1024 channels. At such lengths a convolution is a matrix-vector
 product bound by reading its weights, and torch's CPU convolution (oneDNN) is slow at it: a
 1024-channel, kernel-5 layer at length 2 took 2.16 ms against 0.81 ms as one `addmm` over the
-unfolded windows (0.49 ms in bfloat16), 2 threads, batch 2 (`benchmarks/bench_policy.py`
-measures the whole plan). `torch.compile` did not help (68 -> 67 ms per U-Net forward, after a
-63 s compile), hence this small rewrite. It computes the same sums as `nn.Conv1d`; kernel taps
+unfolded windows (0.49 ms in bfloat16), 2 threads, batch 2; `torch.compile` did not help (68 -> 67
+ms per U-Net forward, after a 63 s compile). Those two were one-off measurements with unshipped
+scripts; `benchmarks/bench_policy.py` measures the whole plan both ways. Hence this small rewrite. It computes the same sums as `nn.Conv1d`; kernel taps
 that only ever meet the zero padding (at lengths shorter than the kernel) are left out.
 """
 

@@ -179,8 +179,7 @@ class SkillDiffuserModel(nn.Module):
             {name: copy.deepcopy(getattr(self, name)) for name in EMA_NETWORKS}
         ).requires_grad_(False)
         self.noise_scheduler = make_noise_scheduler(config)
-        # Built on first use from the config, and again when its settings or the EMA planner change.
-        self._sampler: tuple[tuple, SchedulerMixin] | None = None
+        # Built on first use, and again when the EMA planner's weights or the precision change.
         self._sampling_planner: tuple[tuple, nn.Module] | None = None
         # Optimizer steps seen by the EMA; a buffer, so that it survives checkpoints.
         self.register_buffer("planner_ema_step", torch.zeros((), dtype=torch.long))
@@ -350,14 +349,13 @@ class SkillDiffuserModel(nn.Module):
     # Planning.
 
     def sampler(self) -> SchedulerMixin:
-        """The diffusers scheduler of `noise_scheduler_type`, reset for a new plan."""
-        config = self.config
-        key = (config.noise_scheduler_type, config.timestep_spacing)
-        if self._sampler is None or self._sampler[0] != key:
-            self._sampler = (key, make_sampler(config))
-        sampler = self._sampler[1]
-        # Also clears a multistep solver's record of the previous plan's steps.
-        sampler.set_timesteps(config.num_inference_steps or config.num_train_timesteps)
+        """A fresh diffusers scheduler of `noise_scheduler_type` for one plan, its timesteps set.
+
+        Fresh per plan (about 0.4 ms), so that it always follows the config and a multistep
+        solver carries nothing over from the previous plan.
+        """
+        sampler = make_sampler(self.config)
+        sampler.set_timesteps(self.config.num_inference_steps or self.config.num_train_timesteps)
         return sampler
 
     def sampling_planner(self, device: torch.device) -> nn.Module:
