@@ -6,6 +6,8 @@ Examples:
 skilldiffuser-convert lorel --hdf5=may_08_sawyer_50k/data.hdf5 --labels=may_08_sawyer_50k/labels.csv \
     --repo_id=me/lorel_sawyer --root=datasets/lorel_sawyer
 skilldiffuser-convert mt10 --repo_id=me/mt10 --root=datasets/mt10 --workers=8 --push_to_hub
+skilldiffuser-convert lorel [...] --num_shards=4 --shard_index=0 --root=shards/0   # one machine's share
+skilldiffuser-convert aggregate --shards=shards/0,shards/1,shards/2,shards/3 --repo_id=me/lorel --root=datasets/lorel
 skilldiffuser-convert lorel-collect --episodes=1000 --out=datasets/lorel_generated --workers=2
 skilldiffuser-convert lorel --help
 ```
@@ -23,7 +25,7 @@ from dataclasses import dataclass, fields
 import draccus
 from draccus.utils import DecodingError, ParsingError
 
-from dataset_conversion.configs import LorelCollectConfig, LorelConvertConfig, Mt10ConvertConfig
+from dataset_conversion.configs import AggregateConfig, LorelCollectConfig, LorelConvertConfig, Mt10ConvertConfig
 from dataset_conversion.errors import ConversionInputError
 
 PROG = "skilldiffuser-convert"
@@ -45,6 +47,12 @@ def _run_mt10(cfg: Mt10ConvertConfig) -> None:
     convert_mt10(cfg)
 
 
+def _run_aggregate(cfg: AggregateConfig) -> None:
+    from dataset_conversion.aggregate import aggregate_shards
+
+    aggregate_shards(cfg)
+
+
 def _run_lorel_collect(cfg: LorelCollectConfig) -> None:
     from dataset_conversion.lorel_collect import collect_lorel
 
@@ -59,10 +67,11 @@ class Subcommand:
 
 
 SUBCOMMANDS = {
-    "lorel": Subcommand(
-        LorelConvertConfig, _run_lorel, "Convert the LOReL dataset (data.hdf5 + labels.csv)."
-    ),
+    "lorel": Subcommand(LorelConvertConfig, _run_lorel, "Convert the LOReL dataset (data.hdf5 + labels.csv)."),
     "mt10": Subcommand(Mt10ConvertConfig, _run_mt10, "Collect Meta-World MT10 demos from scripted experts."),
+    "aggregate": Subcommand(
+        AggregateConfig, _run_aggregate, "Merge datasets converted as shards (--num_shards) into one."
+    ),
     "lorel-collect": Subcommand(
         LorelCollectConfig,
         _run_lorel_collect,
@@ -122,13 +131,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DecodingError as err:
         return _fail(err)
 
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    # force: importing lerobot already gave the root logger a WARNING handler (a module-level logging.debug)
+    logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
     try:
         subcommand.run(cfg)
     except ConversionInputError as err:
         return _fail(err)
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; --root was left as it was", file=sys.stderr)
+        print(f"{PROG}: interrupted; --root was left as it was, and the same command resumes", file=sys.stderr)
         return EXIT_INTERRUPTED
     return 0
 

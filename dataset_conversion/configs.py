@@ -26,6 +26,17 @@ def _check_positive(option: str, value: int | None) -> None:
         raise ValueError(f"--{option}={value}: expected a positive integer")
 
 
+def _check_shards(num_shards: int, shard_index: int, push_to_hub: bool) -> None:
+    _check_positive("num_shards", num_shards)
+    if not 0 <= shard_index < num_shards:
+        raise ValueError(f"--shard_index={shard_index}: expected 0 to --num_shards - 1 = {num_shards - 1}")
+    if push_to_hub and num_shards > 1:
+        raise ValueError(
+            "--push_to_hub with --num_shards > 1: push the merged dataset instead"
+            " (`skilldiffuser-convert aggregate --push_to_hub`)"
+        )
+
+
 @dataclass
 class LorelConvertConfig:
     """Convert the LOReL dataset (data.hdf5 + labels.csv) into a LeRobotDataset v3."""
@@ -48,7 +59,16 @@ class LorelConvertConfig:
     max_episodes: int | None = None
     # Source episodes read from the HDF5 file at a time; peak memory grows with it, not with file size.
     chunk_episodes: int = 32
-    # Threads encoding PNG frames in the background (0: encode in the main thread).
+    # Processes converting parts in parallel. Default: this machine's cores.
+    workers: int | None = None
+    # Source episodes per part: the unit of parallel work and of resuming after an interruption.
+    part_episodes: int = 500
+    # Split the source episodes into this many contiguous shards and convert only --shard_index
+    # (one machine's share); `skilldiffuser-convert aggregate` merges the shards' datasets.
+    num_shards: int = 1
+    # The shard to convert, in [0, --num_shards).
+    shard_index: int = 0
+    # Threads writing temporary frames for the video encoder (--use_videos only; 0: in the main thread).
     image_writer_threads: int = 4
     # Replace an existing LeRobot dataset at --root (only once the new one is complete).
     overwrite: bool = False
@@ -63,6 +83,9 @@ class LorelConvertConfig:
         _check_repo_id(self.repo_id)
         _check_positive("max_episodes", self.max_episodes)
         _check_positive("chunk_episodes", self.chunk_episodes)
+        _check_positive("workers", self.workers)
+        _check_positive("part_episodes", self.part_episodes)
+        _check_shards(self.num_shards, self.shard_index, self.push_to_hub)
         if self.image_writer_threads < 0:
             raise ValueError(f"--image_writer_threads={self.image_writer_threads}: expected 0 or more")
 
@@ -85,8 +108,15 @@ class Mt10ConvertConfig:
     instructions: Instructions = "paper"
     # Seed from which every rollout's seed is derived; the dataset does not depend on --workers.
     seed: int = 0
-    # Rollout processes.
-    workers: int = 1
+    # Processes rolling out and writing parts in parallel. Default: this machine's cores.
+    workers: int | None = None
+    # Episode slots per part: the unit of parallel work and of resuming after an interruption.
+    part_episodes: int = 10
+    # Split the episode slots (task by task) into this many contiguous shards and collect only
+    # --shard_index (one machine's share); `skilldiffuser-convert aggregate` merges the shards' datasets.
+    num_shards: int = 1
+    # The shard to collect, in [0, --num_shards).
+    shard_index: int = 0
     # Steps after which a rollout stops and counts as failed (metaworld allows at most 500).
     max_episode_steps: int = 500
     # Rollouts tried, each with its own seed, before an episode slot is given up.
@@ -97,7 +127,7 @@ class Mt10ConvertConfig:
     fast_rendering: bool = True
     # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.
     use_videos: bool = False
-    # Threads encoding PNG frames in the background (0: encode in the main thread).
+    # Threads writing temporary frames for the video encoder (--use_videos only; 0: in the main thread).
     image_writer_threads: int = 4
     # Replace an existing LeRobot dataset at --root (only once the new one is complete).
     overwrite: bool = False
@@ -113,12 +143,42 @@ class Mt10ConvertConfig:
         _check_positive("episodes_per_task", self.episodes_per_task)
         _check_positive("image_size", self.image_size)
         _check_positive("workers", self.workers)
+        _check_positive("part_episodes", self.part_episodes)
+        _check_shards(self.num_shards, self.shard_index, self.push_to_hub)
         _check_positive("max_episode_steps", self.max_episode_steps)
         _check_positive("attempts_per_episode", self.attempts_per_episode)
         if self.seed < 0:
             raise ValueError(f"--seed={self.seed}: expected 0 or more")
         if self.image_writer_threads < 0:
             raise ValueError(f"--image_writer_threads={self.image_writer_threads}: expected 0 or more")
+
+
+@dataclass
+class AggregateConfig:
+    """Merge datasets converted as shards (--num_shards, --shard_index) into one LeRobotDataset v3."""
+
+    # Comma-separated roots of the shards' datasets, in shard order (e.g. out/shard-0,out/shard-1).
+    shards: str
+    # Dataset id USER/NAME of the merged dataset, stored in the metadata and used by --push_to_hub.
+    repo_id: str
+    # Output directory. It must not exist, unless --overwrite is given.
+    root: Path
+    # Replace an existing LeRobot dataset at --root (only once the merged one is complete).
+    overwrite: bool = False
+    # Upload the merged dataset and its dataset card to the Hugging Face Hub under --repo_id.
+    push_to_hub: bool = False
+    # Create the Hub repository as private.
+    private: bool = False
+    # License id written to the dataset card.
+    license: str = "other"
+
+    def __post_init__(self):
+        _check_repo_id(self.repo_id)
+        if not self.shard_roots():
+            raise ValueError(f"--shards={self.shards!r}: expected a comma-separated list of dataset roots")
+
+    def shard_roots(self) -> list[Path]:
+        return [Path(shard) for shard in self.shards.split(",") if shard.strip()]
 
 
 @dataclass

@@ -12,30 +12,42 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_IMAGES, OBS_STATE
-from lerobot.utils.utils import SuppressProgressBars
-from tqdm import tqdm
 
 from dataset_conversion.configs import LorelConvertConfig, Robot
+from dataset_conversion.episode_writer import make_episode_writer
 from dataset_conversion.errors import ConversionInputError
 from dataset_conversion.lorel_hdf5 import (
     LorelLayout,
-    check_values,
+    check_chunk_values,
     inspect_layout,
     iter_chunks,
     to_uint8_image,
 )
 from dataset_conversion.lorel_labels import DROPPED_WORDS, drop_reason, read_labels
 from dataset_conversion.output import (
+    CARD_DESCRIPTION,
+    HUB_TAGS,
     REPORT_FILE,
-    WRITE_ONLY_VIDEO_BACKEND,
     check_output_root,
     push_dataset,
-    staged_output,
     write_report,
+)
+from dataset_conversion.parts import (
+    EPISODE_LENGTHS,
+    Part,
+    convert_parts,
+    default_workers,
+    merge_parts,
+    output_options,
+    part_ranges,
+    parted_output,
+    publish,
+    shard_range,
+    source_identity,
 )
 from lerobot_skilldiffuser.envs.lorel.data_format import (
     FPS,
@@ -71,37 +83,47 @@ class EpisodePlan:
     def num_episodes(self) -> int:
         return sum(len(tasks) for tasks in self.tasks_of_episode.values())
 
+    def tasks_between(self, start: int, stop: int) -> dict[int, list[str]]:
+        """The kept labels of source episodes [start, stop)."""
+        return {episode: tasks for episode, tasks in self.tasks_of_episode.items() if start <= episode < stop}
+
+
+@dataclass(frozen=True)
+class LorelPart:
+    """One part's work: source episodes [start, stop) and the tasks each becomes."""
+
+    cfg: LorelConvertConfig
+    layout: LorelLayout
+    start: int
+    stop: int
+    tasks_of_episode: dict[int, list[str]]
+
 
 def convert_lorel(cfg: LorelConvertConfig) -> None:
     check_output_root(cfg.root, cfg.overwrite)
     layout = inspect_layout(cfg.hdf5, cfg.robot)
     labels = read_labels(cfg.labels, cfg.robot, layout.num_episodes)
     num_read = min(cfg.max_episodes or layout.num_episodes, layout.num_episodes)
-    plan = plan_episodes(labels[:num_read], LABEL_COLUMNS[cfg.robot], cfg.keep_all_labels)
-    _log_plan(plan, num_read, cfg.keep_all_labels)
+    start, stop = shard_range(num_read, cfg.num_shards, cfg.shard_index)
+    plan = plan_episodes(labels[:num_read], LABEL_COLUMNS[cfg.robot], cfg.keep_all_labels, start, stop)
+    _log_plan(plan, stop - start, cfg.keep_all_labels)
     if plan.num_episodes == 0:
         raise ConversionInputError(f"{cfg.labels}: no episode left to convert after label filtering")
-    check_values(cfg.hdf5, num_read, cfg.chunk_episodes)
 
-    start = time.perf_counter()
-    with staged_output(cfg.root, cfg.overwrite) as dataset_root:
-        dataset = LeRobotDataset.create(
-            repo_id=cfg.repo_id,
-            fps=FPS,
-            features=lorel_features(cfg.robot, layout, cfg.use_videos),
-            root=dataset_root,
-            robot_type=cfg.robot,
-            use_videos=cfg.use_videos,
-            image_writer_threads=cfg.image_writer_threads,
-            video_backend=WRITE_ONLY_VIDEO_BACKEND,
-        )
-        try:
-            with SuppressProgressBars():  # one `datasets` bar per saved episode would drown ours
-                source_episodes = _write_episodes(dataset, cfg, layout, plan, num_read)
-        finally:  # on errors and Ctrl-C too: it stops the image-writer threads before staging is deleted
-            dataset.finalize()
-        write_report(dataset_root, _report(cfg, layout, plan, num_read, source_episodes))
-    seconds = time.perf_counter() - start
+    begin = time.perf_counter()
+    run = {"converter": "lorel", "options": output_options(cfg), "sources": source_identity(cfg.hdf5, cfg.labels)}
+    parts = [
+        Part(index, LorelPart(cfg, layout, first, last, plan.tasks_between(first, last)))
+        for index, (first, last) in enumerate(part_ranges(start, stop, cfg.part_episodes))
+        if plan.tasks_between(first, last)
+    ]
+    with parted_output(cfg.root, run) as work_dir:
+        reports = convert_parts(work_dir, parts, write_lorel_part, cfg.workers or default_workers())
+        dataset_root = merge_parts(work_dir, parts, reports, cfg.repo_id, cfg.root.name)
+        source_episodes = [episode for report in reports for episode in report["source_episode_of_episode"]]
+        write_report(dataset_root, _report(cfg, layout, plan, num_read, (start, stop), source_episodes))
+        publish(dataset_root, cfg.root, cfg.overwrite, work_dir)
+    seconds = time.perf_counter() - begin
     num_frames = plan.num_episodes * layout.episode_length
     logger.info(
         "Wrote %d episodes, %d frames, to %s in %.1f s (%.0f frames/s)",
@@ -113,17 +135,50 @@ def convert_lorel(cfg: LorelConvertConfig) -> None:
     )
     if cfg.push_to_hub:
         description = card_description(cfg, layout, plan, num_read)
-        push_dataset(cfg.repo_id, cfg.root, description, ["lorel", cfg.robot], cfg.license, cfg.private)
+        push_dataset(cfg.repo_id, cfg.root, description, hub_tags(cfg), cfg.license, cfg.private)
 
 
-def plan_episodes(labels: list[tuple[str, ...]], columns: tuple[str, ...], keep_all: bool) -> EpisodePlan:
-    """One LeRobot episode per kept label of each source episode.
+def write_lorel_part(part: LorelPart, dataset_root: Path) -> dict:
+    """Convert the part's source episodes into a dataset at `dataset_root`; return the part's report."""
+    cfg, layout = part.cfg, part.layout
+    features = lorel_features(cfg.robot, layout, cfg.use_videos)
+    writer = make_episode_writer(cfg.repo_id, dataset_root, FPS, features, cfg.robot, cfg.image_writer_threads)
+    views = image_keys(cfg.robot, layout.num_views)
+    source_episodes = []
+    try:
+        for chunk in iter_chunks(cfg.hdf5, part.start, part.stop, cfg.chunk_episodes):
+            check_chunk_values(cfg.hdf5, chunk)
+            images = to_uint8_image(chunk.images)  # (n, T, H, W, 3 * views)
+            for offset in range(len(images)):
+                episode = chunk.first_episode + offset
+                frames = {
+                    key: images[offset, ..., view * RGB_CHANNELS : (view + 1) * RGB_CHANNELS]  # (T, H, W, 3)
+                    for view, key in enumerate(views)
+                }
+                frames[OBS_STATE] = chunk.states[offset].astype(np.float32)  # (T, state_dim)
+                frames[ACTION] = chunk.actions[offset].astype(np.float32)  # (T, 5)
+                for task in part.tasks_of_episode.get(episode, []):
+                    writer.add_episode(frames, task)
+                    source_episodes.append(episode)
+    finally:  # on errors too: it stops lerobot's image-writer threads
+        writer.finalize()
+    return {
+        "source_episode_of_episode": source_episodes,
+        EPISODE_LENGTHS: [layout.episode_length] * len(source_episodes),
+    }
+
+
+def plan_episodes(
+    labels: list[tuple[str, ...]], columns: tuple[str, ...], keep_all: bool, start: int = 0, stop: int | None = None
+) -> EpisodePlan:
+    """One LeRobot episode per kept label of each source episode in [start, stop) (default: all).
 
     By default a label is kept unless `drop_reason` names one. With `keep_all`, every non-empty
     label is kept, and an episode without any becomes one episode with the empty task.
     """
     plan = EpisodePlan(tasks_of_episode={})
-    for episode, episode_labels in enumerate(labels):
+    for episode in range(start, len(labels) if stop is None else stop):
+        episode_labels = labels[episode]
         if keep_all:
             plan.tasks_of_episode[episode] = [label for label in episode_labels if label] or [""]
             continue
@@ -164,37 +219,6 @@ def lorel_features(robot: Robot, layout: LorelLayout, use_videos: bool) -> dict[
     return features
 
 
-def _write_episodes(
-    dataset: LeRobotDataset, cfg: LorelConvertConfig, layout: LorelLayout, plan: EpisodePlan, num_read: int
-) -> list[int]:
-    """Add every planned episode; return the source episode of each LeRobot episode."""
-    views = image_keys(cfg.robot, layout.num_views)
-    source_episodes = []
-    with tqdm(total=plan.num_episodes * layout.episode_length, unit="frame", desc="Converting") as progress:
-        for chunk in iter_chunks(cfg.hdf5, num_read, cfg.chunk_episodes):
-            images = to_uint8_image(chunk.images)  # (n, T, H, W, 3 * views)
-            actions = chunk.actions.astype(np.float32)  # (n, T, 5)
-            states = chunk.states.astype(np.float32)  # (n, T, state_dim)
-            for offset in range(len(images)):
-                episode = chunk.first_episode + offset
-                for task in plan.tasks_of_episode.get(episode, []):
-                    for step in range(layout.episode_length):
-                        frame = {
-                            key: np.ascontiguousarray(
-                                images[offset, step, :, :, view * RGB_CHANNELS : (view + 1) * RGB_CHANNELS]
-                            )  # (H, W, 3)
-                            for view, key in enumerate(views)
-                        }
-                        frame[OBS_STATE] = states[offset, step]
-                        frame[ACTION] = actions[offset, step]
-                        frame["task"] = task
-                        dataset.add_frame(frame)
-                    dataset.save_episode()
-                    source_episodes.append(episode)
-                    progress.update(layout.episode_length)
-    return source_episodes
-
-
 def _log_plan(plan: EpisodePlan, num_read: int, keep_all: bool) -> None:
     if keep_all:
         logger.info("Keeping every label of the %d source episodes (--keep_all_labels)", num_read)
@@ -211,20 +235,32 @@ def _log_plan(plan: EpisodePlan, num_read: int, keep_all: bool) -> None:
 
 
 def _report(
-    cfg: LorelConvertConfig, layout: LorelLayout, plan: EpisodePlan, num_read: int, source_episodes: list[int]
+    cfg: LorelConvertConfig,
+    layout: LorelLayout,
+    plan: EpisodePlan,
+    num_read: int,
+    shard: tuple[int, int],
+    source_episodes: list[int],
 ) -> dict:
     return {
         "converter": "skilldiffuser-convert lorel",
         "options": dataclasses.asdict(cfg),
         "episodes_in_file": layout.num_episodes,
         "episodes_read": num_read,
+        "shard_source_episodes": list(shard),  # [start, stop) of this shard (all with --num_shards=1)
         "fps": FPS,
         "fps_derivation": FPS_DERIVATION,
         "image_rounding": ROUNDING_RULE,
         "label_filter": None if cfg.keep_all_labels else _filter_rule(),
         "dropped_labels": plan.dropped,
         "source_episode_of_episode": source_episodes,
+        CARD_DESCRIPTION: card_description(cfg, layout, plan, num_read),
+        HUB_TAGS: hub_tags(cfg),
     }
+
+
+def hub_tags(cfg: LorelConvertConfig) -> list[str]:
+    return ["lorel", cfg.robot]
 
 
 def _filter_rule() -> str:
@@ -240,8 +276,7 @@ def card_description(cfg: LorelConvertConfig, layout: LorelLayout, plan: Episode
         filtering = "none (`--keep_all_labels`); an episode without any label has the empty task."
     else:
         dropped = [
-            f"  - `{column}`: "
-            + ", ".join(f"{len(episodes)} {reason}" for reason, episodes in reasons.items())
+            f"  - `{column}`: " + ", ".join(f"{len(episodes)} {reason}" for reason, episodes in reasons.items())
             for column, reasons in plan.dropped.items()
         ]
         filtering = "\n".join(

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-from tqdm import tqdm
 
 from dataset_conversion.configs import Robot
 from dataset_conversion.errors import ConversionInputError
@@ -98,27 +97,24 @@ def inspect_layout(path: Path, robot: Robot) -> LorelLayout:
         )
 
 
-def iter_chunks(path: Path, num_episodes: int, chunk_episodes: int) -> Iterator[EpisodeChunk]:
-    """The first `num_episodes` episodes, `chunk_episodes` at a time: only one chunk is in memory."""
+def iter_chunks(path: Path, start: int, stop: int, chunk_episodes: int) -> Iterator[EpisodeChunk]:
+    """Episodes [start, stop), `chunk_episodes` at a time: only one chunk is in memory."""
     with h5py.File(path, "r") as file:
-        for start in range(0, num_episodes, chunk_episodes):
-            stop = min(start + chunk_episodes, num_episodes)
+        for first in range(start, stop, chunk_episodes):
+            last = min(first + chunk_episodes, stop)
             yield EpisodeChunk(
-                first_episode=start,
-                images=file[IMAGES_KEY][start:stop],
-                actions=file[ACTIONS_KEY][start:stop],
-                states=file[STATES_KEY][start:stop],
+                first_episode=first,
+                images=file[IMAGES_KEY][first:last],
+                actions=file[ACTIONS_KEY][first:last],
+                states=file[STATES_KEY][first:last],
             )
 
 
-def check_values(path: Path, num_episodes: int, chunk_episodes: int) -> None:
-    """Scan the episodes to convert: finite actions and states, images in [0, 1]."""
-    with tqdm(total=num_episodes, unit="episode", desc="Checking values") as progress:
-        for chunk in iter_chunks(path, num_episodes, chunk_episodes):
-            for key, values in ((ACTIONS_KEY, chunk.actions), (STATES_KEY, chunk.states)):
-                _check_finite(path, key, values, chunk.first_episode)
-            _check_image_range(path, chunk.images, chunk.first_episode)
-            progress.update(len(chunk.images))
+def check_chunk_values(path: Path, chunk: EpisodeChunk) -> None:
+    """Finite actions and states, images in [0, 1]."""
+    for key, values in ((ACTIONS_KEY, chunk.actions), (STATES_KEY, chunk.states)):
+        _check_finite(path, key, values, chunk.first_episode)
+    _check_image_range(path, chunk.images, chunk.first_episode)
 
 
 def _datasets(path: Path, file: h5py.File) -> dict[str, h5py.Dataset]:

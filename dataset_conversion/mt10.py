@@ -10,28 +10,38 @@ observes it (see lerobot_skilldiffuser/envs/mt10_rendering.py), up to and includ
 
 import dataclasses
 import logging
-import multiprocessing
 import time
-from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs.metaworld import TASK_POLICY_MAPPING
-from lerobot.utils.utils import SuppressProgressBars
-from tqdm import tqdm
+from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
 from dataset_conversion.configs import Mt10ConvertConfig
+from dataset_conversion.episode_writer import make_episode_writer
 from dataset_conversion.errors import ConversionInputError
-from dataset_conversion.mt10_rollout import SlotResult, SlotSpec, collect_slot, init_worker
+from dataset_conversion.mt10_rollout import SlotSpec, collect_slot
 from dataset_conversion.output import (
+    CARD_DESCRIPTION,
+    HUB_TAGS,
     REPORT_FILE,
-    WRITE_ONLY_VIDEO_BACKEND,
     check_output_root,
     push_dataset,
-    staged_output,
     write_report,
 )
-from lerobot_skilldiffuser.envs.mt10_rendering import CAMERA_NAME, CORNER2_POSITION
+from dataset_conversion.parts import (
+    EPISODE_LENGTHS,
+    Part,
+    convert_parts,
+    default_workers,
+    merge_parts,
+    output_options,
+    part_ranges,
+    parted_output,
+    publish,
+    shard_range,
+)
+from lerobot_skilldiffuser.envs.mt10_rendering import CAMERA_NAME, CORNER2_POSITION, make_env
 from lerobot_skilldiffuser.envs.mt10_tasks import FPS, MAX_EPISODE_STEPS, MT10_TASKS, instruction, parse_tasks
 
 logger = logging.getLogger(__name__)
@@ -41,6 +51,7 @@ ROBOT_TYPE = "sawyer"
 IMAGE_NAMES = ["height", "width", "channels"]
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
+HUB_TAG_LIST = ["metaworld", "mt10"]
 
 
 @dataclass
@@ -88,8 +99,6 @@ def slot_specs(cfg: Mt10ConvertConfig, tasks: list[str]) -> list[SlotSpec]:
             slot=slot,
             seed=cfg.seed,
             expert=TASK_POLICY_MAPPING[task],
-            image_size=cfg.image_size,
-            fast_rendering=cfg.fast_rendering,
             max_steps=cfg.max_episode_steps,
             max_attempts=cfg.attempts_per_episode,
             keep_failed=cfg.keep_failed,
@@ -97,6 +106,14 @@ def slot_specs(cfg: Mt10ConvertConfig, tasks: list[str]) -> list[SlotSpec]:
         for task in tasks
         for slot in range(cfg.episodes_per_task)
     ]
+
+
+@dataclass(frozen=True)
+class Mt10Part:
+    """One part's work: a range of episode slots."""
+
+    cfg: Mt10ConvertConfig
+    specs: list[SlotSpec]
 
 
 def convert_mt10(cfg: Mt10ConvertConfig) -> None:
@@ -107,77 +124,96 @@ def convert_mt10(cfg: Mt10ConvertConfig) -> None:
             f"--max_episode_steps={cfg.max_episode_steps}: metaworld allows at most {MAX_EPISODE_STEPS}"
         )
     specs = slot_specs(cfg, tasks)
+    start, stop = shard_range(len(specs), cfg.num_shards, cfg.shard_index)
+    tasks = list(dict.fromkeys(spec.task for spec in specs[start:stop]))  # this shard's
+    parts = [
+        Part(index, Mt10Part(cfg, specs[first:last]))
+        for index, (first, last) in enumerate(part_ranges(start, stop, cfg.part_episodes))
+    ]
 
-    start = time.perf_counter()
-    with staged_output(cfg.root, cfg.overwrite) as dataset_root:
-        dataset = LeRobotDataset.create(
-            repo_id=cfg.repo_id,
-            fps=FPS,
-            features=mt10_features(cfg.image_size, cfg.use_videos),
-            root=dataset_root,
-            robot_type=ROBOT_TYPE,
-            use_videos=cfg.use_videos,
-            image_writer_threads=cfg.image_writer_threads,
-            video_backend=WRITE_ONLY_VIDEO_BACKEND,
-        )
-        try:
-            # Spawned, not forked: this process holds torch's threads. Workers ignore Ctrl-C and
-            # are terminated with the pool, so that only this process reports the interruption.
-            context = multiprocessing.get_context("spawn")
-            with SuppressProgressBars(), context.Pool(cfg.workers, initializer=init_worker) as pool:
-                collection = _write_episodes(dataset, cfg, tasks, pool.imap(collect_slot, specs), len(specs))
-        finally:  # on errors and Ctrl-C too: it stops the image-writer threads before staging is deleted
-            dataset.finalize()
-        if dataset.meta.total_episodes == 0:
+    begin = time.perf_counter()
+    run = {"converter": "mt10", "options": output_options(cfg)}
+    with parted_output(cfg.root, run) as work_dir:
+        reports = convert_parts(work_dir, parts, write_mt10_part, cfg.workers or default_workers())
+        collection = _merge_collections(tasks, reports)
+        if not collection.episodes:
             raise ConversionInputError(
                 "no rollout succeeded; raise --attempts_per_episode or --max_episode_steps, or pass --keep_failed"
             )
-        write_report(dataset_root, _report(cfg, tasks, collection))
-    minutes = (time.perf_counter() - start) / 60
+        dataset_root = merge_parts(work_dir, parts, reports, cfg.repo_id, cfg.root.name)
+        write_report(dataset_root, _report(cfg, tasks, (start, stop), collection))
+        publish(dataset_root, cfg.root, cfg.overwrite, work_dir)
+    minutes = (time.perf_counter() - begin) / 60
     _log_tallies(collection.tallies)
+    num_frames = sum(length for report in reports for length in report[EPISODE_LENGTHS])
     logger.info(
         "Wrote %d episodes, %d frames, to %s in %.1f min (%.1f episodes/min)",
-        dataset.meta.total_episodes,
-        dataset.meta.total_frames,
+        len(collection.episodes),
+        num_frames,
         cfg.root,
         minutes,
-        dataset.meta.total_episodes / minutes,
+        len(collection.episodes) / minutes,
     )
     if cfg.push_to_hub:
         description = card_description(cfg, collection.tallies)
-        push_dataset(cfg.repo_id, cfg.root, description, ["metaworld", "mt10"], cfg.license, cfg.private)
+        push_dataset(cfg.repo_id, cfg.root, description, HUB_TAG_LIST, cfg.license, cfg.private)
 
 
-def _write_episodes(
-    dataset: LeRobotDataset,
-    cfg: Mt10ConvertConfig,
-    tasks: list[str],
-    results: Iterable[SlotResult],
-    num_slots: int,
-) -> Collection:
-    """Save the kept rollouts in slot order (task by task), whichever worker made them."""
-    collection = Collection(tallies={task: TaskTally() for task in tasks}, episodes=[])
-    with tqdm(total=num_slots, unit="episode", desc="Collecting") as progress:
-        for result in results:
-            tally = collection.tallies[result.spec.task]
+def write_mt10_part(part: Mt10Part, dataset_root: Path) -> dict:
+    """Roll out the part's slots and write the kept episodes at `dataset_root`; return the part's report."""
+    cfg = part.cfg
+    writer = make_episode_writer(
+        cfg.repo_id,
+        dataset_root,
+        FPS,
+        mt10_features(cfg.image_size, cfg.use_videos),
+        ROBOT_TYPE,
+        cfg.image_writer_threads,
+    )
+    tallies: dict[str, TaskTally] = {}
+    episodes, lengths = [], []
+    # The part's envs, one per task (building one takes about a second), all closed at the end:
+    # closing one MuJoCo renderer leaves the others rendering black frames.
+    envs: dict[str, SawyerXYZEnv] = {}
+    try:
+        for spec in part.specs:
+            if spec.task not in envs:
+                envs[spec.task] = make_env(spec.task, cfg.image_size, cfg.fast_rendering)
+            result = collect_slot(spec, envs[spec.task])
+            tally = tallies.setdefault(spec.task, TaskTally())
             tally.attempts += result.attempts
             tally.successes += result.successes
-            progress.update()
             if result.episode is None:
                 tally.slots_given_up += 1
                 continue
-            task = instruction(result.spec.task, cfg.instructions)
-            for image, state, action in zip(
-                result.episode.images, result.episode.states, result.episode.actions, strict=True
-            ):
-                dataset.add_frame(
-                    {"observation.image": image, "observation.state": state, "action": action, "task": task}
-                )
-            dataset.save_episode()
+            frames = {
+                "observation.image": result.episode.images,
+                "observation.state": result.episode.states,
+                "action": result.episode.actions,
+            }
+            writer.add_episode(frames, instruction(spec.task, cfg.instructions))
             tally.episodes += 1
-            collection.episodes.append(
-                {"task": result.spec.task, "slot": result.spec.slot, "seed": result.episode.seed}
-            )
+            episodes.append({"task": spec.task, "slot": spec.slot, "seed": result.episode.seed})
+            lengths.append(len(result.episode.actions))
+    finally:  # on errors too: it stops lerobot's image-writer threads
+        writer.finalize()
+        for env in envs.values():
+            env.close()
+    return {
+        "tallies": {task: dataclasses.asdict(tally) for task, tally in tallies.items()},
+        "episodes": episodes,
+        EPISODE_LENGTHS: lengths,
+    }
+
+
+def _merge_collections(tasks: list[str], reports: list[dict]) -> Collection:
+    collection = Collection(tallies={task: TaskTally() for task in tasks}, episodes=[])
+    for report in reports:
+        for task, counts in report["tallies"].items():
+            tally = collection.tallies[task]
+            for name, count in counts.items():
+                setattr(tally, name, getattr(tally, name) + count)
+        collection.episodes.extend(report["episodes"])
     return collection
 
 
@@ -208,10 +244,11 @@ def _rendering(cfg: Mt10ConvertConfig) -> str:
     )
 
 
-def _report(cfg: Mt10ConvertConfig, tasks: list[str], collection: Collection) -> dict:
+def _report(cfg: Mt10ConvertConfig, tasks: list[str], shard: tuple[int, int], collection: Collection) -> dict:
     return {
         "converter": "skilldiffuser-convert mt10",
         "options": dataclasses.asdict(cfg),
+        "shard_slots": list(shard),  # [start, stop) of this shard's episode slots, task by task
         "fps": FPS,
         "rendering": _rendering(cfg),
         "instructions": {task: instruction(task, cfg.instructions) for task in tasks},
@@ -221,6 +258,8 @@ def _report(cfg: Mt10ConvertConfig, tasks: list[str], collection: Collection) ->
             for task, tally in collection.tallies.items()
         },
         "episodes": collection.episodes,
+        CARD_DESCRIPTION: card_description(cfg, collection.tallies),
+        HUB_TAGS: HUB_TAG_LIST,
     }
 
 

@@ -3,10 +3,9 @@
 Each slot (task, slot index) tries up to `max_attempts` rollouts; attempt a of slot s of task t
 uses the env seed `rollout_seed(seed, t, s, a)`, so the collected data depend on `--seed` only,
 not on how many workers share the slots or in which order they finish. This module imports
-neither lerobot nor torch, which keeps spawned workers light.
+neither lerobot nor torch.
 """
 
-import signal
 import warnings
 from dataclasses import dataclass
 
@@ -14,7 +13,7 @@ import numpy as np
 from metaworld.policies.policy import Policy
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
-from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
+from lerobot_skilldiffuser.envs.mt10_rendering import observe, reset_env
 
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # metaworld's and lerobot's action space
 
@@ -26,8 +25,6 @@ class SlotSpec:
     slot: int
     seed: int  # the run's --seed
     expert: type[Policy]
-    image_size: int
-    fast_rendering: bool
     max_steps: int
     max_attempts: int
     keep_failed: bool
@@ -48,13 +45,6 @@ class SlotResult:
     attempts: int
     successes: int
     episode: Episode | None  # None when every attempt failed
-
-
-def init_worker() -> None:
-    """Pool initializer: leave Ctrl-C to the parent, which terminates the pool."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # Experts warn whenever an action exceeds [-1, 1]; run_expert clips them, as the env would.
-    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
 
 
 def rollout_seed(seed: int, task_index: int, slot: int, attempt: int) -> int:
@@ -80,19 +70,15 @@ def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int) -> 
     return Episode(seed, success, np.stack(images), np.stack(states), np.stack(actions))
 
 
-# One env per (task, size, rendering) in each worker process: building one takes about a second.
-_envs: dict[tuple[str, int, bool], SawyerXYZEnv] = {}
-
-
-def collect_slot(spec: SlotSpec) -> SlotResult:
-    """Roll out the expert until one rollout succeeds (or, with keep_failed, once)."""
-    key = (spec.task, spec.image_size, spec.fast_rendering)
-    if key not in _envs:
-        _envs[key] = make_env(spec.task, spec.image_size, spec.fast_rendering)
+def collect_slot(spec: SlotSpec, env: SawyerXYZEnv) -> SlotResult:
+    """Roll out the expert in `env` (spec.task's) until one rollout succeeds (or, with keep_failed, once)."""
     expert = spec.expert()
-    for attempt in range(spec.max_attempts):
-        seed = rollout_seed(spec.seed, spec.task_index, spec.slot, attempt)
-        episode = run_expert(_envs[key], expert, seed, spec.max_steps)
-        if episode.success or spec.keep_failed:
-            return SlotResult(spec, attempts=attempt + 1, successes=int(episode.success), episode=episode)
+    with warnings.catch_warnings():
+        # Experts warn whenever an action exceeds [-1, 1]; run_expert clips them, as the env would.
+        warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
+        for attempt in range(spec.max_attempts):
+            seed = rollout_seed(spec.seed, spec.task_index, spec.slot, attempt)
+            episode = run_expert(env, expert, seed, spec.max_steps)
+            if episode.success or spec.keep_failed:
+                return SlotResult(spec, attempts=attempt + 1, successes=int(episode.success), episode=episode)
     return SlotResult(spec, attempts=spec.max_attempts, successes=0, episode=None)

@@ -15,10 +15,13 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from dataset_contents import dataset_contents, saved_rerun_recording
 from dataset_conversion.cli import EXIT_INTERRUPTED, EXIT_USER_ERROR, main
+from dataset_conversion.episode_writer import EpisodeWriter
 from dataset_conversion.lorel import FPS, SAWYER_ACTION_NAMES, SAWYER_STATE_NAMES, plan_episodes
 from dataset_conversion.lorel_hdf5 import to_uint8_image
 from dataset_conversion.output import REPORT_FILE
+from dataset_conversion.parts import PARTS_DIR, FrameCountError, work_dir_of
 from tiny_setup import LEROBOT_TRAIN, lerobot_train_args, run_command, tiny_policy_cli_args
 
 REPO_ID = "test/lorel"
@@ -85,9 +88,7 @@ def valid_arrays(num_episodes: int = 3, steps: int = 4) -> dict[str, np.ndarray]
 
 
 def valid_labels(num_episodes: int = 3) -> pd.DataFrame:
-    return pd.DataFrame(
-        {"Episode Number": range(num_episodes), "Text Description": ["close drawer"] * num_episodes}
-    )
+    return pd.DataFrame({"Episode Number": range(num_episodes), "Text Description": ["close drawer"] * num_episodes})
 
 
 def lorel_args(files: LorelFiles, root: Path, *options: str) -> list[str]:
@@ -135,8 +136,7 @@ def test_to_uint8_image_inverts_division_by_255():
 # Conversion.
 
 
-def test_convert_sawyer_round_trip(tmp_path, caplog):
-    caplog.set_level("INFO")
+def test_convert_sawyer_round_trip(tmp_path, capsys):
     files = write_lorel_files(tmp_path, {"Text Description": LABELS})
     root = tmp_path / "out"
 
@@ -175,9 +175,13 @@ def test_convert_sawyer_round_trip(tmp_path, caplog):
         "NaN/empty label": [2, 6],
         "contains 'wave'": [4],
     }
-    assert "Kept 3 of 7 source episodes, dropped 4" in caplog.text
-    assert "1 contains 'nothing', 2 NaN/empty label, 1 contains 'wave'" in caplog.text
-    assert not list(tmp_path.glob(".out.incomplete-*"))
+    # What the user reads: lerobot's import had already configured the root logger, so these lines
+    # reach stderr only because the CLI reconfigures it.
+    err = capsys.readouterr().err
+    assert "Kept 3 of 7 source episodes, dropped 4" in err
+    assert "1 contains 'nothing', 2 NaN/empty label, 1 contains 'wave'" in err
+    assert f"Wrote 3 episodes, 60 frames, to {root}" in err
+    assert not work_dir_of(root).exists()
 
 
 def test_convert_keep_all_labels_and_max_episodes(tmp_path):
@@ -214,9 +218,7 @@ def test_convert_franka_one_episode_per_label_and_four_views(tmp_path):
         for step, item in enumerate(episode_items(dataset, episode)):
             assert item["task"] == task
             for view, key in enumerate(views):
-                assert np.array_equal(
-                    uint8_hwc(item[key]), files.frames[source, step, :, :, 3 * view : 3 * view + 3]
-                )
+                assert np.array_equal(uint8_hwc(item[key]), files.frames[source, step, :, :, 3 * view : 3 * view + 3])
 
 
 def test_keep_all_labels_keeps_every_non_empty_label():
@@ -384,7 +386,7 @@ def test_malformed_input_fails_with_one_line(tmp_path, capsys, case):
 
     line = _assert_one_line_error(capsys, fragment)
     assert f"{tmp_path / file_name}" in line
-    assert not root.exists() and not list(tmp_path.glob(".out.incomplete-*"))
+    assert not root.exists() and not work_dir_of(root).exists()
 
 
 @pytest.mark.parametrize(
@@ -406,7 +408,7 @@ def test_damaged_file_fails_with_one_line(tmp_path, capsys, damage, file_name, f
 
     line = _assert_one_line_error(capsys, fragment)
     assert f"{damaged}" in line
-    assert not root.exists() and not list(tmp_path.glob(".out.incomplete-*"))
+    assert not root.exists() and not work_dir_of(root).exists()
 
 
 @pytest.mark.parametrize(
@@ -454,60 +456,142 @@ def test_existing_root_needs_overwrite(tmp_path, capsys):
     not_a_dataset = tmp_path / "notes"
     not_a_dataset.mkdir()
     (not_a_dataset / "todo.txt").write_text("keep me")
+    capsys.readouterr()  # drop lerobot's torchcodec warning (with its traceback) from the loads above
     assert main(lorel_args(files, not_a_dataset, "--overwrite")) == EXIT_USER_ERROR
     _assert_one_line_error(capsys, "is not a LeRobot dataset")
     assert (not_a_dataset / "todo.txt").read_text() == "keep me"
 
 
-def _start_conversion(tmp_path: Path, files: LorelFiles, root: Path) -> tuple[subprocess.Popen, list[Path]]:
-    """Start the CLI in a subprocess and wait until its first episodes are written to staging."""
-    process = subprocess.Popen(
-        [sys.executable, "-m", "dataset_conversion.cli", *lorel_args(files, root)],
+def _start_conversion(files: LorelFiles, root: Path, *options: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "dataset_conversion.cli", *lorel_args(files, root, *options)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         # A shell starts background jobs with SIGINT ignored, and children inherit that; Python
         # then never raises KeyboardInterrupt. Give the CLI the default, as in a terminal.
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
+
+
+def _finished_parts(root: Path) -> list[Path]:
+    return sorted((work_dir_of(root) / PARTS_DIR).glob("part-*"))
+
+
+def _wait_for_parts(root: Path, count: int, process: subprocess.Popen) -> None:
     deadline = time.monotonic() + 120
-    written: list[Path] = []
-    while not written and process.poll() is None and time.monotonic() < deadline:
+    while len(_finished_parts(root)) < count and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
-        written = list(tmp_path.glob(f".{root.name}.incomplete-*/{root.name}/data/*/*.parquet"))
-    assert written, f"the conversion ended before it could be interrupted: {process.communicate()[1]!r}"
-    return process, written
+    assert len(_finished_parts(root)) >= count, f"no {count} parts finished: {process.communicate()[1]!r}"
 
 
-LONG_LABELS = {"Text Description": ["close drawer"] * 400}  # minutes of work: it is always cut short
+# 60 episodes in parts of 2: seconds of work in 30 parts, so a signal always lands mid-way.
+MANY_LABELS = {"Text Description": ["close drawer", "turn faucet left"] * 30}
+IN_PARTS = ("--part_episodes=2", "--workers=1")
 
 
-def test_killed_conversion_leaves_no_dataset_and_rerun_starts_clean(tmp_path):
-    files = write_lorel_files(tmp_path, LONG_LABELS, height=8, width=8)
+def test_killed_conversion_resumes_into_the_uninterrupted_dataset(tmp_path, capsys):
+    files = write_lorel_files(tmp_path, MANY_LABELS, height=8, width=8)
     root = tmp_path / "out"
-    process, written = _start_conversion(tmp_path, files, root)
+    process = _start_conversion(files, root, *IN_PARTS)
+    _wait_for_parts(root, 3, process)
 
     process.send_signal(signal.SIGKILL)
     process.wait()
 
-    assert not root.exists()
-    staging = written[0].parents[3]
-    assert (staging / root.name / "meta" / "info.json").is_file()  # the partial copy stays out of the way
-    assert main(lorel_args(files, root, "--max_episodes=2")) == 0
-    assert not staging.exists()
-    assert LeRobotDataset(REPO_ID, root=root).meta.total_episodes == 2
+    assert not root.exists()  # nothing at --root, complete or not
+    finished = len(_finished_parts(root))
+    assert 3 <= finished < 30
+    assert main(lorel_args(files, root, *IN_PARTS)) == 0
+    assert f"{finished} of 30 parts were finished by an earlier run" in capsys.readouterr().err
+    assert not work_dir_of(root).exists()
+    uninterrupted = tmp_path / "uninterrupted"
+    assert main(lorel_args(files, uninterrupted, *IN_PARTS)) == 0
+    assert dataset_contents(root) == dataset_contents(uninterrupted)
+    assert LeRobotDataset(REPO_ID, root=root).meta.total_frames == 60 * STEPS
 
 
-def test_ctrl_c_removes_the_partial_output(tmp_path):
-    files = write_lorel_files(tmp_path, LONG_LABELS, height=8, width=8)
+def test_ctrl_c_keeps_the_finished_parts_and_other_options_start_over(tmp_path, capsys):
+    files = write_lorel_files(tmp_path, MANY_LABELS, height=8, width=8)
     root = tmp_path / "out"
-    process, _ = _start_conversion(tmp_path, files, root)
+    process = _start_conversion(files, root, *IN_PARTS)
+    _wait_for_parts(root, 1, process)
 
     process.send_signal(signal.SIGINT)
     _, err = process.communicate(timeout=60)
 
     assert process.returncode == EXIT_INTERRUPTED
-    assert b"interrupted" in err and b"Traceback" not in err
-    assert not root.exists() and not list(tmp_path.glob(".out.incomplete-*"))
+    assert b"interrupted" in err and b"the same command resumes" in err and b"Traceback" not in err
+    assert not root.exists() and _finished_parts(root)
+    assert main(lorel_args(files, root, *IN_PARTS, "--max_episodes=5")) == 0
+    assert "with other options" in capsys.readouterr().err
+    assert LeRobotDataset(REPO_ID, root=root).meta.total_episodes == 5
+
+
+def test_shards_aggregate_into_the_single_run_dataset(tmp_path):
+    files = write_lorel_files(tmp_path, {"Text Description": LABELS * 3}, height=8, width=8)
+    single = tmp_path / "single"
+    assert main(lorel_args(files, single, "--part_episodes=4", "--workers=2")) == 0
+    shards = [tmp_path / f"shard-{index}" for index in range(2)]
+    for index, shard in enumerate(shards):  # as separate processes, as on separate machines
+        options = ("--num_shards=2", f"--shard_index={index}", "--part_episodes=3", "--workers=1")
+        run_command([sys.executable, "-m", "dataset_conversion.cli", *lorel_args(files, shard, *options)])
+    merged = tmp_path / "merged"
+
+    assert main(["aggregate", f"--shards={shards[0]},{shards[1]}", f"--repo_id={REPO_ID}", f"--root={merged}"]) == 0
+
+    assert dataset_contents(merged) == dataset_contents(single)
+    assert len(dataset_contents(single)["lengths"]) == 3 * len(KEPT)
+    report = json.loads((merged / REPORT_FILE).read_text())
+    assert [shard["shard_source_episodes"] for shard in report["shard_reports"]] == [[0, 10], [10, 21]]
+    single_report = json.loads((single / REPORT_FILE).read_text())
+    sources = [episode for shard in report["shard_reports"] for episode in shard["source_episode_of_episode"]]
+    assert sources == single_report["source_episode_of_episode"]
+
+
+def test_lerobot_dataset_viz_saves_a_recording_of_a_lorel_episode(tmp_path):
+    files = write_lorel_files(tmp_path, {"Text Description": LABELS}, height=8, width=8)
+    root = tmp_path / "out"
+    assert main(lorel_args(files, root)) == 0
+    recording = saved_rerun_recording(REPO_ID, root, episode=2, output_dir=tmp_path / "viz")
+    assert {"/observation.image", "/action", "/state"} <= set(recording["entities"])
+    assert any("frame_index" in timeline for timeline in recording["timelines"])
+
+
+def test_a_lost_frame_fails_loudly(tmp_path, monkeypatch):
+    files = write_lorel_files(tmp_path, {"Text Description": LABELS}, height=8, width=8)
+    add_episode = EpisodeWriter.add_episode
+    monkeypatch.setattr(
+        EpisodeWriter,
+        "add_episode",
+        lambda self, frames, task: add_episode(self, {k: v[:-1] for k, v in frames.items()}, task),
+    )
+    root = tmp_path / "out"
+    with pytest.raises(FrameCountError, match=f"episode 0 has {STEPS - 1}, expected {STEPS}"):
+        main(lorel_args(files, root, "--workers=1"))
+    assert not root.exists()
+
+
+@pytest.mark.parametrize(
+    ("options", "fragment"),
+    [
+        (("--num_shards=2", "--shard_index=2"), "--shard_index=2: expected 0 to --num_shards - 1 = 1"),
+        (("--num_shards=2", "--push_to_hub"), "push the merged dataset instead"),
+        (("--workers=0",), "--workers=0: expected a positive integer"),
+        (("--part_episodes=0",), "--part_episodes=0: expected a positive integer"),
+    ],
+)
+def test_bad_parallel_options_fail_with_one_line(tmp_path, capsys, options, fragment):
+    files = write_lorel_files(tmp_path, {"Text Description": ["close drawer"]}, steps=2, height=4, width=4)
+    assert main(lorel_args(files, tmp_path / "out", *options)) == EXIT_USER_ERROR
+    _assert_one_line_error(capsys, fragment)
+
+
+def test_aggregate_refuses_a_shard_that_is_not_a_dataset(tmp_path, capsys):
+    (tmp_path / "notes").mkdir()
+    args = ["aggregate", f"--shards={tmp_path / 'notes'}", f"--repo_id={REPO_ID}", f"--root={tmp_path / 'out'}"]
+    assert main(args) == EXIT_USER_ERROR
+    _assert_one_line_error(capsys, "is not a LeRobot dataset (no meta/info.json)")
+    assert not (tmp_path / "out").exists()
 
 
 # Hub.
@@ -519,9 +603,7 @@ def test_push_to_hub_uploads_the_dataset_with_its_card(tmp_path, monkeypatch):
 
     calls: dict[str, list] = {"upload_folder": [], "card": []}
     monkeypatch.setattr(huggingface_hub.HfApi, "create_repo", lambda self, **kwargs: None)
-    monkeypatch.setattr(
-        huggingface_hub.HfApi, "upload_folder", lambda self, **kw: calls["upload_folder"].append(kw)
-    )
+    monkeypatch.setattr(huggingface_hub.HfApi, "upload_folder", lambda self, **kw: calls["upload_folder"].append(kw))
     monkeypatch.setattr(huggingface_hub.HfApi, "delete_tag", lambda self, *args, **kwargs: None)
     monkeypatch.setattr(huggingface_hub.HfApi, "create_tag", lambda self, *args, **kwargs: None)
     monkeypatch.setattr(DatasetCard, "push_to_hub", lambda card, **kwargs: calls["card"].append(str(card)))
@@ -548,7 +630,7 @@ def test_push_to_hub_uploads_the_dataset_with_its_card(tmp_path, monkeypatch):
 def test_help_lists_subcommands_and_options(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
-    assert "lorel" in out and "mt10" in out
+    assert "lorel" in out and "mt10" in out and "aggregate" in out
 
     with pytest.raises(SystemExit) as exit_info:
         main(["lorel", "--help"])
@@ -562,14 +644,24 @@ def test_help_lists_subcommands_and_options(capsys):
         "--robot",
         "--keep_all_labels",
         "--push_to_hub",
+        "--workers",
+        "--part_episodes",
+        "--num_shards",
+        "--shard_index",
     ):
         assert option in out
     assert "Keep the episodes labelled NaN/empty" in out
 
+    with pytest.raises(SystemExit) as exit_info:
+        main(["aggregate", "--help"])
+    assert exit_info.value.code == 0
+    assert "Comma-separated roots of the shards' datasets" in capsys.readouterr().out
+
 
 def test_unknown_subcommand_fails_with_one_line(capsys):
     assert main(["lorel-convert"]) == EXIT_USER_ERROR
-    _assert_one_line_error(capsys, "unknown subcommand 'lorel-convert'; expected one of: lorel, mt10, lorel-collect")
+    expected = "expected one of: lorel, mt10, aggregate, lorel-collect"
+    _assert_one_line_error(capsys, f"unknown subcommand 'lorel-convert'; {expected}")
 
 
 def test_converted_lorel_dataset_trains_under_lerobot_train(tmp_path, text_encoder):

@@ -10,11 +10,14 @@ from lerobot.envs.metaworld import TASK_DESCRIPTIONS, TASK_POLICY_MAPPING, Metaw
 from metaworld.env_dict import MT10_V3
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
-from dataset_conversion.cli import EXIT_USER_ERROR, main
+from dataset_contents import dataset_contents, saved_rerun_recording
+from dataset_conversion import mt10
+from dataset_conversion.cli import EXIT_INTERRUPTED, EXIT_USER_ERROR, main
 from dataset_conversion.configs import Mt10ConvertConfig
 from dataset_conversion.mt10 import TaskTally, card_description
 from dataset_conversion.mt10_rollout import rollout_seed, run_expert
 from dataset_conversion.output import REPORT_FILE
+from dataset_conversion.parts import PARTS_DIR, work_dir_of
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
 from lerobot_skilldiffuser.envs.mt10_tasks import FPS, MAX_EPISODE_STEPS, MT10_TASKS, PAPER_INSTRUCTIONS, instruction
 
@@ -26,11 +29,8 @@ SEED = 3
 MAX_STEPS = 200
 
 
-@pytest.fixture(scope="module")
-def mt10_root(tmp_path_factory) -> Path:
-    """2 tasks x 2 episodes, collected by 2 worker processes."""
-    root = tmp_path_factory.mktemp("mt10") / "out"
-    args = [
+def mt10_args(root: Path, *options: str) -> list[str]:
+    return [
         "mt10",
         f"--repo_id={REPO_ID}",
         f"--root={root}",
@@ -40,9 +40,15 @@ def mt10_root(tmp_path_factory) -> Path:
         f"--max_episode_steps={MAX_STEPS}",
         f"--seed={SEED}",
         "--instructions=lerobot",
-        "--workers=2",
+        *options,
     ]
-    assert main(args) == 0
+
+
+@pytest.fixture(scope="module")
+def mt10_root(tmp_path_factory) -> Path:
+    """2 tasks x 2 episodes, in 4 parts collected by 2 worker processes."""
+    root = tmp_path_factory.mktemp("mt10") / "out"
+    assert main(mt10_args(root, "--workers=2", "--part_episodes=1")) == 0
     return root
 
 
@@ -119,6 +125,46 @@ def test_mt10_episodes_do_not_depend_on_the_worker_count(mt10_root):
     assert np.array_equal(rerun.images, written["images"])
     assert np.array_equal(rerun.states, written["states"])
     assert np.array_equal(rerun.actions, written["actions"])
+
+
+def test_mt10_shards_aggregate_into_the_single_run_dataset(mt10_root, tmp_path):
+    shards = [tmp_path / f"shard-{index}" for index in range(2)]
+    for index, shard in enumerate(shards):
+        assert main(mt10_args(shard, "--num_shards=2", f"--shard_index={index}", "--workers=1")) == 0
+    assert [LeRobotDataset(REPO_ID, root=shard).meta.total_episodes for shard in shards] == [2, 2]
+    merged = tmp_path / "merged"
+
+    assert main(["aggregate", f"--shards={shards[0]},{shards[1]}", f"--repo_id={REPO_ID}", f"--root={merged}"]) == 0
+
+    assert dataset_contents(merged) == dataset_contents(mt10_root)
+
+
+def test_lerobot_dataset_viz_saves_a_recording_of_an_mt10_episode(mt10_root, tmp_path):
+    recording = saved_rerun_recording(REPO_ID, mt10_root, episode=1, output_dir=tmp_path)
+    assert {"/observation.image", "/action", "/state"} <= set(recording["entities"])
+    assert any("frame_index" in timeline for timeline in recording["timelines"])
+
+
+def test_interrupted_mt10_collection_resumes_into_the_same_dataset(mt10_root, tmp_path, monkeypatch, capsys):
+    collect_slot = mt10.collect_slot
+    calls = []
+
+    def interrupted_at_the_third_slot(spec, env):
+        calls.append(spec)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return collect_slot(spec, env)
+
+    monkeypatch.setattr(mt10, "collect_slot", interrupted_at_the_third_slot)
+    root = tmp_path / "out"
+    assert main(mt10_args(root, "--workers=1", "--part_episodes=1")) == EXIT_INTERRUPTED
+    assert not root.exists() and len(list((work_dir_of(root) / PARTS_DIR).glob("part-*"))) == 2
+    monkeypatch.setattr(mt10, "collect_slot", collect_slot)
+
+    assert main(mt10_args(root, "--workers=1", "--part_episodes=1")) == 0
+
+    assert "2 of 4 parts were finished by an earlier run" in capsys.readouterr().err
+    assert dataset_contents(root) == dataset_contents(mt10_root)
 
 
 def test_observations_match_lerobot_metaworld_env():

@@ -398,7 +398,8 @@ def _fail(message: object) -> int:
 
 
 def main() -> int:
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    # force: importing lerobot already gave the root logger a WARNING handler (a module-level logging.debug)
+    logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
     register_third_party_plugins()
     try:
         skills_main()
