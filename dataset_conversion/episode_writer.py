@@ -113,10 +113,6 @@ class EpisodeWriter:
         self._file_index = 0
         self._file_first_frame = 0
 
-    @property
-    def num_frames(self) -> int:
-        return self.meta.total_frames
-
     def add_episode(self, frames: dict[str, np.ndarray], task: str) -> None:
         """Append one episode: `frames` maps every user feature of the dataset to its (T, ...) array."""
         missing = set(self.meta.features) - set(frames) - set(INDEX_COLUMNS)
@@ -225,10 +221,6 @@ class VideoEpisodeWriter:
             image_writer_threads=image_writer_threads,
             video_backend=WRITE_ONLY_VIDEO_BACKEND,
         )
-
-    @property
-    def num_frames(self) -> int:
-        return self.dataset.meta.total_frames
 
     def add_episode(self, frames: dict[str, np.ndarray], task: str) -> None:
         length = len(next(iter(frames.values())))

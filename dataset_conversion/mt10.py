@@ -51,7 +51,7 @@ ROBOT_TYPE = "sawyer"
 IMAGE_NAMES = ["height", "width", "channels"]
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
-HUB_TAG_LIST = ["metaworld", "mt10"]
+MT10_HUB_TAGS = ["metaworld", "mt10"]
 
 
 @dataclass
@@ -156,7 +156,7 @@ def convert_mt10(cfg: Mt10ConvertConfig) -> None:
     )
     if cfg.push_to_hub:
         description = card_description(cfg, collection.tallies)
-        push_dataset(cfg.repo_id, cfg.root, description, HUB_TAG_LIST, cfg.license, cfg.private)
+        push_dataset(cfg.repo_id, cfg.root, description, MT10_HUB_TAGS, cfg.license, cfg.private)
 
 
 def write_mt10_part(part: Mt10Part, dataset_root: Path) -> dict:
@@ -259,7 +259,7 @@ def _report(cfg: Mt10ConvertConfig, tasks: list[str], shard: tuple[int, int], co
         },
         "episodes": collection.episodes,
         CARD_DESCRIPTION: card_description(cfg, collection.tallies),
-        HUB_TAGS: HUB_TAG_LIST,
+        HUB_TAGS: MT10_HUB_TAGS,
     }
 
 
