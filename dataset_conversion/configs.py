@@ -15,6 +15,10 @@ from lerobot_skilldiffuser.envs.mt10_tasks import Instructions
 Robot = Literal["sawyer", "franka"]
 
 
+# zlib level of the converters' PNG frames (lerobot's own writer uses 6 for "image" features).
+DEFAULT_PNG_COMPRESS_LEVEL = 1
+
+
 def _check_repo_id(repo_id: str) -> None:
     owner, _, name = repo_id.partition("/")
     if not owner or not name or "/" in name:
@@ -24,6 +28,11 @@ def _check_repo_id(repo_id: str) -> None:
 def _check_positive(option: str, value: int | None) -> None:
     if value is not None and value < 1:
         raise ValueError(f"--{option}={value}: expected a positive integer")
+
+
+def _check_png_compress_level(level: int) -> None:
+    if not 0 <= level <= 9:
+        raise ValueError(f"--png_compress_level={level}: expected a zlib level from 0 to 9")
 
 
 def _check_shards(num_shards: int, shard_index: int, push_to_hub: bool) -> None:
@@ -55,6 +64,9 @@ class LorelConvertConfig:
     keep_all_labels: bool = False
     # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.
     use_videos: bool = False
+    # zlib level of the PNG frames (0-9; without --use_videos). Lossless at every level: it trades
+    # encoding time for size (rendered 64x64 frames: level 1 takes half the time of 6, 0.4% larger).
+    png_compress_level: int = DEFAULT_PNG_COMPRESS_LEVEL
     # Read only the first N source episodes (before label filtering). Default: all.
     max_episodes: int | None = None
     # Source episodes read from the HDF5 file at a time; peak memory grows with it, not with file size.
@@ -86,6 +98,7 @@ class LorelConvertConfig:
         _check_positive("workers", self.workers)
         _check_positive("part_episodes", self.part_episodes)
         _check_shards(self.num_shards, self.shard_index, self.push_to_hub)
+        _check_png_compress_level(self.png_compress_level)
         if self.image_writer_threads < 0:
             raise ValueError(f"--image_writer_threads={self.image_writer_threads}: expected 0 or more")
 
@@ -127,6 +140,8 @@ class Mt10ConvertConfig:
     fast_rendering: bool = True
     # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.
     use_videos: bool = False
+    # zlib level of the PNG frames (0-9; without --use_videos), as for `lorel`.
+    png_compress_level: int = DEFAULT_PNG_COMPRESS_LEVEL
     # Threads writing temporary frames for the video encoder (--use_videos only; 0: in the main thread).
     image_writer_threads: int = 4
     # Replace an existing LeRobot dataset at --root (only once the new one is complete).
@@ -147,6 +162,7 @@ class Mt10ConvertConfig:
         _check_shards(self.num_shards, self.shard_index, self.push_to_hub)
         _check_positive("max_episode_steps", self.max_episode_steps)
         _check_positive("attempts_per_episode", self.attempts_per_episode)
+        _check_png_compress_level(self.png_compress_level)
         if self.seed < 0:
             raise ValueError(f"--seed={self.seed}: expected 0 or more")
         if self.image_writer_threads < 0:

@@ -38,7 +38,7 @@ from dataset_conversion.output import WRITE_ONLY_VIDEO_BACKEND
 
 # lerobot's compression level for "image" features (LeRobotDataset.add_frame); PNG is lossless at
 # every level, so the level trades encoding time for file size only.
-PNG_COMPRESS_LEVEL = 6
+LEROBOT_PNG_COMPRESS_LEVEL = 6
 # Episodes of metadata lerobot buffers before it writes them to meta/episodes/.
 METADATA_BUFFER_EPISODES = 100
 IMAGE_CHANNEL_SCALE = 255.0  # lerobot's image statistics are in [0, 1]
@@ -60,10 +60,10 @@ def datasets_progress_bars_off() -> Iterator[None]:
             datasets.enable_progress_bars()
 
 
-def encode_png(image: np.ndarray) -> bytes:
+def encode_png(image: np.ndarray, compress_level: int = LEROBOT_PNG_COMPRESS_LEVEL) -> bytes:
     """(H, W, 3) uint8 to PNG bytes."""
     buffer = io.BytesIO()
-    PIL.Image.fromarray(np.ascontiguousarray(image)).save(buffer, format="png", compress_level=PNG_COMPRESS_LEVEL)
+    PIL.Image.fromarray(np.ascontiguousarray(image)).save(buffer, format="png", compress_level=compress_level)
     return buffer.getvalue()
 
 
@@ -93,6 +93,7 @@ class EpisodeWriter:
         features: dict[str, dict],
         robot_type: str | None,
         data_files_size_in_mb: int | None = None,  # None: lerobot's default
+        png_compress_level: int = LEROBOT_PNG_COMPRESS_LEVEL,
     ):
         if any(feature["dtype"] == "video" for feature in features.values()):
             raise ValueError("EpisodeWriter stores camera frames as PNG images, not videos")
@@ -106,6 +107,7 @@ class EpisodeWriter:
             metadata_buffer_size=METADATA_BUFFER_EPISODES,
             data_files_size_in_mb=data_files_size_in_mb,
         )
+        self._png_compress_level = png_compress_level
         self._schema = get_hf_features_from_features(self.meta.features).arrow_schema
         self._image_keys = set(self.meta.image_keys)
         self._writer: pq.ParquetWriter | None = None
@@ -174,7 +176,7 @@ class EpisodeWriter:
         field_type = self._schema.field(name).type
         if name in self._image_keys:  # datasets' Image storage: struct<bytes, path>, named as lerobot names them
             images = [
-                {"bytes": encode_png(image), "path": IMAGE_FILE_NAME.format(frame)}
+                {"bytes": encode_png(image, self._png_compress_level), "path": IMAGE_FILE_NAME.format(frame)}
                 for frame, image in enumerate(values)
             ]
             return pa.array(images, type=field_type)
@@ -240,8 +242,9 @@ def make_episode_writer(
     features: dict[str, dict],
     robot_type: str | None,
     image_writer_threads: int,
+    png_compress_level: int,
 ) -> EpisodeWriter | VideoEpisodeWriter:
     """EpisodeWriter for PNG frames; lerobot's own writer (through VideoEpisodeWriter) for videos."""
     if any(feature["dtype"] == "video" for feature in features.values()):
         return VideoEpisodeWriter(repo_id, root, fps, features, robot_type, image_writer_threads)
-    return EpisodeWriter(repo_id, root, fps, features, robot_type)
+    return EpisodeWriter(repo_id, root, fps, features, robot_type, png_compress_level=png_compress_level)

@@ -142,7 +142,9 @@ def write_lorel_part(part: LorelPart, dataset_root: Path) -> dict:
     """Convert the part's source episodes into a dataset at `dataset_root`; return the part's report."""
     cfg, layout = part.cfg, part.layout
     features = lorel_features(cfg.robot, layout, cfg.use_videos)
-    writer = make_episode_writer(cfg.repo_id, dataset_root, FPS, features, cfg.robot, cfg.image_writer_threads)
+    writer = make_episode_writer(
+        cfg.repo_id, dataset_root, FPS, features, cfg.robot, cfg.image_writer_threads, cfg.png_compress_level
+    )
     views = image_keys(cfg.robot, layout.num_views)
     source_episodes = []
     try:

@@ -169,6 +169,7 @@ def write_mt10_part(part: Mt10Part, dataset_root: Path) -> dict:
         mt10_features(cfg.image_size, cfg.use_videos),
         ROBOT_TYPE,
         cfg.image_writer_threads,
+        cfg.png_compress_level,
     )
     tallies: dict[str, TaskTally] = {}
     episodes, lengths = [], []

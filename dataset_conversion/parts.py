@@ -35,6 +35,8 @@ from typing import Any
 
 import datasets
 import pyarrow.parquet as pq
+from datasets.table import embed_table_storage
+from lerobot.datasets import io_utils
 from lerobot.datasets.aggregate import aggregate_datasets
 from lerobot.datasets.io_utils import load_episodes, load_info
 from tqdm import tqdm
@@ -54,6 +56,8 @@ DATASETS_CACHE_DIR = "datasets_cache"
 TMP_SUFFIX = ".tmp"
 REPLACED_DIR = "replaced"  # where publish() moves the dataset it replaces, inside the work dir
 EPISODE_LENGTHS = "episode_lengths"  # the key of a part's report that lists its episodes' frame counts
+# Rows per call of the image embedding in a merge (see `batched_image_embedding`).
+EMBED_BATCH_ROWS = 100
 # Options that change how a conversion runs or what happens to its result, not the dataset itself.
 RUN_ONLY_OPTIONS = ("workers", "overwrite", "push_to_hub", "private", "license", "image_writer_threads")
 
@@ -182,7 +186,7 @@ def merge_datasets(
     shutil.rmtree(merged.parent, ignore_errors=True)
     merged.parent.mkdir(parents=True)
     start = time.perf_counter()
-    with datasets_cache_in(work_dir / DATASETS_CACHE_DIR), datasets_progress_bars_off():
+    with datasets_cache_in(work_dir / DATASETS_CACHE_DIR), datasets_progress_bars_off(), batched_image_embedding():
         aggregate_datasets([repo_id] * len(roots), repo_id, roots=list(roots), aggr_root=merged, concatenate_data=False)
     logger.info("Merged %d datasets in %.1f s", len(roots), time.perf_counter() - start)
     check_episode_lengths(merged, expected_lengths)
@@ -220,6 +224,30 @@ def check_episode_lengths(dataset_root: Path, expected: Sequence[int]) -> None:
         frames = [round((stop - begin) * info.fps) for begin, stop in zip(start, end, strict=True)]
         if frames != lengths:
             raise FrameCountError(f"{dataset_root}: {key} video frames per episode {_mismatch(frames, lengths)}")
+
+
+def _embed_images_in_batches(dataset: datasets.Dataset) -> datasets.Dataset:
+    """lerobot's `io_utils.embed_images`, on `EMBED_BATCH_ROWS` rows per call instead of one."""
+    dataset_format = dataset.format
+    embedded = dataset.with_format("arrow").map(embed_table_storage, batched=True, batch_size=EMBED_BATCH_ROWS)
+    return embedded.with_format(**dataset_format)
+
+
+@contextmanager
+def batched_image_embedding() -> Iterator[None]:
+    """lerobot's `embed_images` runs `embed_table_storage` in batches for the block.
+
+    lerobot's aggregation writes every data file of an image dataset through `embed_images`, which
+    maps `embed_table_storage` over the rows one at a time (`batched=False`): about 0.85 ms a frame,
+    most of a merge. The same function over batches of rows gives the same table (the tests
+    compare) about 40 times faster. No lerobot option does this; the swap is undone on leaving.
+    """
+    original = io_utils.embed_images
+    io_utils.embed_images = _embed_images_in_batches
+    try:
+        yield
+    finally:
+        io_utils.embed_images = original
 
 
 @contextmanager

@@ -434,6 +434,8 @@ def test_bad_option_fails_with_one_line(tmp_path, capsys):
     _assert_one_line_error(capsys, "--max_episodes=0: expected a positive integer")
     assert main(lorel_args(files, tmp_path / "out", "--repo_id=no_slash")) == EXIT_USER_ERROR
     _assert_one_line_error(capsys, "--repo_id='no_slash': expected USER/NAME")
+    assert main(lorel_args(files, tmp_path / "out", "--png_compress_level=10")) == EXIT_USER_ERROR
+    _assert_one_line_error(capsys, "--png_compress_level=10: expected a zlib level from 0 to 9")
 
 
 # Output safety.

@@ -95,6 +95,19 @@ def test_lerobot_reads_every_frame_back(both_writers):
         assert item["task"] == task and item["frame_index"].item() == step
 
 
+def test_png_compress_level_changes_the_bytes_not_the_frames(tmp_path):
+    sizes = {}
+    for level in (0, 9):
+        writer = EpisodeWriter("test/writer", tmp_path / str(level), FPS, FEATURES, None, png_compress_level=level)
+        for frames, task in episodes()[:2]:
+            smooth = np.cumsum(frames["observation.image"] // 64, axis=2).astype(np.uint8)  # noise does not compress
+            writer.add_episode({**frames, "observation.image": smooth}, task)
+        writer.finalize()
+        sizes[level] = sum(path.stat().st_size for path in (tmp_path / str(level) / "data").rglob("*.parquet"))
+    assert dataset_contents(tmp_path / "0") == dataset_contents(tmp_path / "9")
+    assert sizes[0] > sizes[9]
+
+
 def test_frame_count_check_names_the_short_episode(both_writers):
     _, ours = both_writers
     check_episode_lengths(ours, LENGTHS)  # the true counts pass

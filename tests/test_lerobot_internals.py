@@ -3,6 +3,7 @@ pyproject.toml) and checked here, so that an upgrade that moves one fails here a
 
 import inspect
 
+from lerobot.datasets import aggregate, io_utils
 from lerobot.envs import configs as env_configs
 from lerobot.envs.metaworld import MetaworldEnv
 from lerobot.policies import pretrained
@@ -30,3 +31,10 @@ def test_metaworld_env_builds_its_env_through_the_hook_mt10_env_overrides():
     assert "_ensure_env" in vars(MT10Env)
     for method in (MetaworldEnv.reset, MetaworldEnv.step, MetaworldEnv.render):
         assert "self._ensure_env()" in inspect.getsource(method)
+
+
+def test_lerobots_aggregation_embeds_images_through_the_function_the_merge_swaps():
+    # parts.batched_image_embedding replaces io_utils.embed_images: aggregate.py writes image data
+    # files with io_utils.to_parquet_with_hf_images, which looks `embed_images` up when it runs.
+    assert aggregate.to_parquet_with_hf_images is io_utils.to_parquet_with_hf_images
+    assert "embed_images(ds)" in inspect.getsource(io_utils.to_parquet_with_hf_images)
