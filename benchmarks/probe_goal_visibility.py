@@ -43,6 +43,8 @@ class ProbeConfig:
     policy_config: Path = Path("configs/mt10_cpu.json")
     # The policy's `vision_backbone` to probe instead of the config's (e.g. "resnet18").
     vision_backbone: str | None = None
+    # The policy's `image_encoder_channels` to probe instead of the config's (e.g. [16,16,32,32]).
+    image_encoder_channels: list[int] | None = None
     # The policy's `image_encoder_keypoints` to probe instead of the config's (e.g. 32).
     image_encoder_keypoints: int | None = None
     # The policy's `image_encoder_mlp_dims` to probe instead of the config's (e.g. [256]).
@@ -76,7 +78,7 @@ def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
 def make_encoder(cfg: ProbeConfig) -> nn.Module:
     policy = json.loads(cfg.policy_config.read_text())["policy"]
     encoder_keys = ("vision_backbone", "image_encoder_channels", "image_encoder_mlp_dims", "image_encoder_keypoints")
-    policy.update({key: getattr(cfg, key) for key in encoder_keys if getattr(cfg, key, None) is not None})
+    policy.update({key: getattr(cfg, key) for key in encoder_keys if getattr(cfg, key) is not None})
     config = SkillDiffuserConfig(
         device="cpu",
         image_size=cfg.image_size,

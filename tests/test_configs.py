@@ -39,6 +39,7 @@ def test_skilldiffuser_config_trains_two_steps(name, trained, text_encoder, tmp_
             assert saved["policy"][key] == value, key
     assert saved["batch_size"] == 2 and saved["steps"] == 2  # CLI overrides win over the file
     assert saved["scheduler"]["num_warmup_steps"] == paper["policy"]["scheduler_warmup_steps"]
+    assert saved["scheduler"]["name"] == saved["policy"]["scheduler_name"]  # the config's schedule runs
 
 
 def test_cpu_diffusion_baseline_config_trains_two_steps(trained, tmp_path):

@@ -1,7 +1,7 @@
 """The whole pipeline on a small built-in default, offline, on a CPU: collect, train, evaluate, report.
 
     skilldiffuser-quickstart                          # sized for about 15 minutes on 2 CPU cores
-    skilldiffuser-quickstart --output_dir=outputs/qs --train_steps=2000 --overwrite=true
+    skilldiffuser-quickstart --output_dir=outputs/qs --train_steps=3000 --overwrite=true
 
 It runs the real console scripts, one after the other, and prints each command:
 1. `skilldiffuser-convert mt10`: scripted-expert demos of a few MT10 tasks;
@@ -28,6 +28,7 @@ from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, PRETR
 from .eval_summary import CHART_NAME, TABLE_NAME
 
 LOG_TAIL_LINES = 40
+QUICKSTART_TRAIN_STEPS = 2000
 DEFAULT_POLICY_CONFIG = Path("configs/mt10_cpu.json")
 
 
@@ -48,10 +49,9 @@ class QuickstartConfig:
     # The lerobot-train config (relative paths are taken from the current directory: run it from
     # the repository root, as `make quickstart` does).
     policy_config: Path = DEFAULT_POLICY_CONFIG
-    # Training steps (None: the config's, 2000 in configs/mt10_cpu.json). Measured on 2 idle cores
-    # that train about 3 steps/s: 2000 steps in 670 s, the whole run in 15 min; slower machines of
-    # the same kind took 0.7 s a step.
-    train_steps: int | None = None
+    # Training steps (None: the config's, 3000 in configs/mt10_cpu.json). 2000 keeps the whole run
+    # within about 15 minutes on 2 CPU cores (2000 steps took 463-670 s on such machines).
+    train_steps: int | None = QUICKSTART_TRAIN_STEPS
     # Batch size (default: the config's).
     batch_size: int | None = None
     # Evaluation episodes per task.
