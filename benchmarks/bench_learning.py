@@ -309,6 +309,21 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
     return "\n".join(lines)
 
 
+def report_per_task(measured: dict) -> str:
+    """SkillDiffuser's plan quality per instruction and seed, each against the instruction's own mean action."""
+    lines = [
+        "| seed | instruction | plan quality | first action | inverse dynamics (floor) | chunks |",
+        "|---|---|---|---|---|---|",
+    ]
+    for seed, numbers in measured.get("skilldiffuser", {}).items():
+        for task, quality in numbers["plan_quality_per_task"].items():
+            lines.append(
+                f"| {seed} | {task} | {quality['plan']:.3f} | {quality['first_action']:.3f} "
+                f"| {quality['inverse_dynamics']:.3f} | {quality['chunks']} |"
+            )
+    return "\n".join(lines)
+
+
 @draccus.wrap()
 def main(cfg: LearningBenchmarkConfig) -> None:
     start = time.perf_counter()
@@ -338,12 +353,16 @@ def main(cfg: LearningBenchmarkConfig) -> None:
                 plan_quality=quality["plan"],
                 first_action_quality=quality["first_action"],
                 inverse_dynamics_quality=quality["inverse_dynamics"],
+                plan_quality_per_task=quality["per_task"],
                 skill_task_mutual_information=quality["skill_task_mutual_information"],
                 dataset_codes_used=skills["codebook_usage"]["codes_used"],
                 dataset_skill_purity=skills["skill_instruction_purity"],
             )
         measured.setdefault(policy, {})[seed] = numbers
     table = report(cfg, stages, measured)
+    if "skilldiffuser" in measured:
+        table += "\n\nPlan quality per instruction, against its own mean action (held-out chunks):\n\n"
+        table += report_per_task(measured)
     total = time.perf_counter() - start
     summary = f"{table}\n\nStage wall times (s): {json.dumps(stages.timings)}\nThis run: {total:.0f} s."
     (cfg.output_dir / "report.md").write_text(summary + "\n")

@@ -11,7 +11,7 @@
 `plan_quality_every` steps; `dataset_plan_quality` measures them on any LeRobotDataset.
 """
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from lerobot.datasets.factory import resolve_delta_timestamps
@@ -23,6 +23,17 @@ from torch.utils.data import DataLoader, Subset
 
 from .nn_utils import evaluation_mode
 from .skill_statistics import skill_instruction_purity
+
+
+@dataclass
+class TaskPlanQuality:
+    """The plan-quality ratios on one instruction's chunks, against that instruction's own mean
+    action: 1 means the plans say no more than which task it is."""
+
+    plan: float
+    first_action: float
+    inverse_dynamics: float
+    chunks: int
 
 
 @dataclass
@@ -38,9 +49,8 @@ class PlanQuality:
     # Distinct skills chosen.
     skills_used: int
     chunks: int
-
-    def as_log(self, prefix: str = "") -> dict[str, float]:
-        return {f"{prefix}{key}": float(value) for key, value in asdict(self).items()}
+    # The same ratios per instruction, each against its own mean action.
+    per_task: dict[str, TaskPlanQuality]
 
 
 @dataclass
@@ -75,16 +85,32 @@ def _error_ratio(prediction: Tensor, target: Tensor, valid: Tensor, baseline: Te
     return float((error * valid).sum() / (reference * valid).sum().clamp_min(torch.finfo(error.dtype).tiny))
 
 
+def _ratios(planned: Tensor, decoded: Tensor, target: Tensor, valid: Tensor) -> TaskPlanQuality:
+    """The three ratios of chunks (B, H - 1, A) against the mean action of those chunks."""
+    mean_action = (target * valid[..., None]).sum(dim=(0, 1)) / valid.sum().clamp_min(1.0)  # (A,)
+    return TaskPlanQuality(
+        plan=_error_ratio(planned, target, valid, mean_action),
+        first_action=_error_ratio(planned[:, :1], target[:, :1], valid[:, :1], mean_action),
+        inverse_dynamics=_error_ratio(decoded, target, valid, mean_action),
+        chunks=len(target),
+    )
+
+
 def _quality(out: _PlanOutputs) -> PlanQuality:
-    mean_action = (out.target * out.valid[..., None]).sum(dim=(0, 1)) / out.valid.sum().clamp_min(1.0)  # (A,)
+    overall = _ratios(out.planned, out.decoded, out.target, out.valid)
+    per_task = {}
+    for task in sorted(set(out.tasks)):
+        chunks = torch.tensor([chunk_task == task for chunk_task in out.tasks], device=out.target.device)
+        per_task[task] = _ratios(out.planned[chunks], out.decoded[chunks], out.target[chunks], out.valid[chunks])
     purity = skill_instruction_purity(out.skills, out.tasks)
     return PlanQuality(
-        plan=_error_ratio(out.planned, out.target, out.valid, mean_action),
-        first_action=_error_ratio(out.planned[:, :1], out.target[:, :1], out.valid[:, :1], mean_action),
-        inverse_dynamics=_error_ratio(out.decoded, out.target, out.valid, mean_action),
+        plan=overall.plan,
+        first_action=overall.first_action,
+        inverse_dynamics=overall.inverse_dynamics,
         skill_task_mutual_information=purity.mutual_information,
         skills_used=len(set(out.skills)),
-        chunks=len(out.skills),
+        chunks=overall.chunks,
+        per_task=per_task,
     )
 
 

@@ -32,6 +32,24 @@ def test_plan_quality_is_zero_for_the_dataset_actions_and_one_for_their_mean(pol
     assert quality.skills_used == 2 and quality.chunks == 8
 
 
+def test_per_task_plan_quality_is_against_each_tasks_own_mean_action(policy):
+    model = policy.model
+    batch = training_batch(policy.config, batch_size=8)
+    tasks = list(batch["task"])
+    is_first = torch.tensor([task == tasks[0] for task in tasks])
+    batch["action"][is_first] += 3.0  # the two instructions' actions differ on average
+    task_means = batch["action"].clone()
+    for task_chunks in (is_first, ~is_first):
+        task_means[task_chunks] = batch["action"][task_chunks].mean(dim=(0, 1))
+    model.plan_actions = lambda observations, tasks, generator=None: (task_means, torch.zeros(8, dtype=torch.long))
+    quality = plan_quality(model, batch)
+    assert quality.plan < 0.5  # knowing the task explains most of the spread over both tasks
+    assert sorted(quality.per_task) == sorted(set(tasks))
+    for task, task_quality in quality.per_task.items():
+        assert task_quality.plan == pytest.approx(1.0)  # and nothing within a task
+        assert task_quality.chunks == tasks.count(task)
+
+
 def test_plan_quality_ignores_padded_actions(policy):
     model = policy.model
     batch = training_batch(policy.config, batch_size=4)
