@@ -6,7 +6,7 @@ are then tiled into a LOReL-format file of `--lorel_episodes` episodes (PNG enco
 for a repeated frame; random noise would not compress like a render). Each conversion runs as its
 own `skilldiffuser-convert` process with its default options except `--workers`; memory is the
 peak, over the run, of the summed proportional set size (PSS) of that process and its workers,
-sampled every 0.2 s. The resume row kills (SIGKILL) a 2-worker conversion once 60% of its parts are finished
+sampled every second. The resume row kills (SIGKILL) a 2-worker conversion once 60% of its parts are finished
 and times the rerun of the same command. The MT10 row collects scripted-expert demos.
 
 Examples:
@@ -46,7 +46,9 @@ from lerobot_skilldiffuser.envs.lorel.data_format import (
 )
 
 MIB = 1024 * 1024
-SAMPLE_EVERY_S = 0.2
+# Reading a process's PSS walks its page tables: 15-40 ms per process here, so sampling the converter
+# and its 2 workers 5 times a second took about a fifth of a core from the run being measured.
+SAMPLE_EVERY_S = 1.0
 RESUME_KILL_FRACTION = 0.6
 MEMORY_COLUMN = "peak memory MiB (PSS, all processes)"
 LOREL_WROTE = re.compile(r"Wrote (\d+) episodes, (\d+) frames, .* in ([\d.]+) s \((\d+) frames/s\)")
