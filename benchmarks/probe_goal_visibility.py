@@ -54,7 +54,9 @@ class ProbeConfig:
     held_out_fraction: float = 0.15
     steps: int = 3000
     batch_size: int = 64
-    lr: float = 1e-3
+    # The policy's own encoder rate (`observation_encoder_lr` of mt10_cpu.json): at 1e-3 the fresh
+    # encoder stays at the mean goal (10.3% within 5 cm), at 1e-4 it places 51.3%.
+    lr: float = 1e-4
     seed: int = 0
     # A trained SkillDiffuser checkpoint: read the goal linearly out of its latent states instead of
     # training a fresh encoder (ridge regression with this weight).
