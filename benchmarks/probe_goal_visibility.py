@@ -55,7 +55,7 @@ class ProbeConfig:
     steps: int = 3000
     batch_size: int = 64
     # The policy's own encoder rate (`observation_encoder_lr` of mt10_cpu.json): at 1e-3 the fresh
-    # encoder stays at the mean goal (10.3% within 5 cm), at 1e-4 it places 51.3%.
+    # encoder stays at the mean goal (10.3 percent within 5 cm), at 1e-4 it places 51.3 percent.
     lr: float = 1e-4
     seed: int = 0
     # A trained SkillDiffuser checkpoint: read the goal linearly out of its latent states instead of

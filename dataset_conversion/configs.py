@@ -65,7 +65,8 @@ class LorelConvertConfig:
     # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.
     use_videos: bool = False
     # zlib level of the PNG frames (0-9; without --use_videos). Lossless at every level: it trades
-    # encoding time for size (rendered 64x64 frames: level 1 takes half the time of 6, 0.4% larger).
+    # encoding time for size (rendered 64x64 frames: level 1 takes half the time of 6, for 0.4
+    # percent more bytes).
     png_compress_level: int = DEFAULT_PNG_COMPRESS_LEVEL
     # Read only the first N source episodes (before label filtering). Default: all.
     max_episodes: int | None = None

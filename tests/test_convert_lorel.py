@@ -650,9 +650,17 @@ def test_help_lists_subcommands_and_options(capsys):
         "--part_episodes",
         "--num_shards",
         "--shard_index",
+        "--png_compress_level",
     ):
         assert option in out
     assert "Keep the episodes labelled NaN/empty" in out
+    assert "'dest':" not in out  # argparse prints an option's raw dict when its help text breaks "%" formatting
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["mt10", "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert "--png_compress_level" in out and "'dest':" not in out
 
     with pytest.raises(SystemExit) as exit_info:
         main(["aggregate", "--help"])
