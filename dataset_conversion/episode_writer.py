@@ -60,7 +60,7 @@ def datasets_progress_bars_off() -> Iterator[None]:
             datasets.enable_progress_bars()
 
 
-def encode_png(image: np.ndarray, compress_level: int = LEROBOT_PNG_COMPRESS_LEVEL) -> bytes:
+def encode_png(image: np.ndarray, compress_level: int) -> bytes:
     """(H, W, 3) uint8 to PNG bytes."""
     buffer = io.BytesIO()
     PIL.Image.fromarray(np.ascontiguousarray(image)).save(buffer, format="png", compress_level=compress_level)
