@@ -18,7 +18,7 @@ from tiny_setup import IMAGE_KEY, TINY_POLICY_OVERRIDES
 
 MOVES = {"move left": (-1, 0), "move right": (1, 0), "move up": (0, -1), "move down": (0, 1)}
 SIZE, SQUARE = 16, 3
-TRAIN_STEPS = 600
+TRAIN_STEPS = 1000  # past the step (400-600 here, later on other CPUs) where the skills split by instruction
 BATCH = 32
 
 # The fixes of configs/mt10_cpu.json on the tiny test model.
