@@ -11,6 +11,7 @@
 `plan_quality_every` steps; `dataset_plan_quality` measures them on any LeRobotDataset.
 """
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -28,7 +29,8 @@ from .skill_statistics import skill_instruction_purity
 @dataclass
 class TaskPlanQuality:
     """The plan-quality ratios on one instruction's chunks, against that instruction's own mean
-    action: 1 means the plans say no more than which task it is."""
+    action: 1 means the plans say no more than which task it is. NaN where the instruction's
+    actions never vary (its mean action is already exact)."""
 
     plan: float
     first_action: float
@@ -79,10 +81,18 @@ def _plan_outputs(model: nn.Module, batch: dict, generator: torch.Generator | No
 
 
 def _error_ratio(prediction: Tensor, target: Tensor, valid: Tensor, baseline: Tensor) -> float:
-    """Squared error of `prediction` over that of `baseline`, summed over the valid steps (B, T)."""
+    """Squared error of `prediction` over that of `baseline`, summed over the valid steps (B, T).
+
+    NaN where the baseline has no error to compare with (chunks whose actions never vary, up to
+    rounding), rather than a ratio to rounding noise.
+    """
     error = ((prediction - target) ** 2).mean(dim=-1)  # (B, T)
     reference = ((baseline - target) ** 2).mean(dim=-1)
-    return float((error * valid).sum() / (reference * valid).sum().clamp_min(torch.finfo(error.dtype).tiny))
+    reference_total = (reference * valid).sum()
+    scale = ((target**2).mean(dim=-1) * valid).sum()
+    if reference_total <= torch.finfo(reference.dtype).eps * scale:
+        return math.nan
+    return float((error * valid).sum() / reference_total)
 
 
 def _ratios(planned: Tensor, decoded: Tensor, target: Tensor, valid: Tensor) -> TaskPlanQuality:

@@ -50,6 +50,20 @@ def test_per_task_plan_quality_is_against_each_tasks_own_mean_action(policy):
         assert task_quality.chunks == tasks.count(task)
 
 
+def test_per_task_plan_quality_is_nan_where_a_tasks_actions_never_vary(policy):
+    model = policy.model
+    batch = training_batch(policy.config, batch_size=8)
+    tasks = list(batch["task"])
+    is_first = torch.tensor([task == tasks[0] for task in tasks])
+    batch["action"][is_first] = 0.3  # one action throughout: its own mean action is exact
+    planned = batch["action"] + 0.1
+    model.plan_actions = lambda observations, tasks, generator=None: (planned, torch.zeros(8, dtype=torch.long))
+    quality = plan_quality(model, batch)
+    assert math.isfinite(quality.plan)
+    assert math.isnan(quality.per_task[tasks[0]].plan)
+    assert math.isfinite(quality.per_task[next(task for task in tasks if task != tasks[0])].plan)
+
+
 def test_plan_quality_ignores_padded_actions(policy):
     model = policy.model
     batch = training_batch(policy.config, batch_size=4)
