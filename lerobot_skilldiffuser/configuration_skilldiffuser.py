@@ -66,6 +66,10 @@ class SkillDiffuserConfig(PreTrainedConfig):
             paper's "lorel_conv"; global pooling for a ResNet). K reads out K spatial-softmax
             keypoints (x, y) instead (lerobot diffusion's read-out), which keeps where small
             things such as a goal marker are.
+        image_random_shift: Training-only augmentation (DrQ's random shift; the paper has none):
+            each training sample's frames, its history and future alike, are shifted by the same
+            random offset of up to this many pixels (at `image_size`) in x and y, edges repeated.
+            A demo then shows its goal at many places, not one. 0 turns it off.
         use_state: Add a linear embedding of `observation.state` to the image embedding. The
             paper plans from images only.
         hidden_dim: Width of the skill predictor and of the latent states.
@@ -153,6 +157,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     image_encoder_kernel_size: int = 4
     image_encoder_mlp_dims: tuple[int, ...] = (512, 512, 512, 512)
     image_encoder_keypoints: int | None = None
+    image_random_shift: int = 0
     use_state: bool = False
 
     # Skill predictor.
@@ -264,6 +269,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
             )
         if self.text_feature_cache_size < 1:
             raise ValueError(f"`text_feature_cache_size` must be positive. Got {self.text_feature_cache_size=}")
+        if not 0 <= self.image_random_shift < self.image_size // 2:
+            raise ValueError(
+                f"`image_random_shift` must be in [0, image_size // 2). Got {self.image_random_shift=} "
+                f"and {self.image_size=}"
+            )
         if self.image_encoder_keypoints is not None and self.image_encoder_keypoints < 1:
             raise ValueError(
                 f"`image_encoder_keypoints` must be None or positive. Got {self.image_encoder_keypoints=}"

@@ -4,13 +4,14 @@ import copy
 
 import pytest
 import torch
+import torch.nn.functional as F  # noqa: N812
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
 from lerobot_skilldiffuser.text_encoder import FrozenTextEncoder
-from lerobot_skilldiffuser.vision import LorelConvEncoder, ResNetEncoder
+from lerobot_skilldiffuser.vision import LorelConvEncoder, ObservationEncoder, ResNetEncoder
 from tiny_setup import ACTION_DIM, IMAGE_KEY, IMAGE_SHAPE, STATE_DIM, TASKS, tiny_config
 
 BATCH = 4
@@ -422,6 +423,33 @@ def test_accepts_frames_of_any_size(policy):
         assert policy.select_action(rollout_batch(height=height)).shape == (BATCH, ACTION_DIM)
 
 
+def test_random_shift_moves_each_training_sample_as_a_whole_and_never_in_eval(text_encoder):
+    torch.manual_seed(0)
+    config = tiny_config(text_encoder, image_random_shift=2)
+    encoder = ObservationEncoder(config)
+    size, frames = config.image_size, 3
+    images = torch.rand(64 * frames, 3, size, size)  # ((B T), C, S, S), B = 64
+    shifted = encoder._shift_per_sample(images, batch_size=64).view(64, frames, 3, size, size)
+    padded = F.pad(images.view(64, frames * 3, size, size), (2, 2, 2, 2), mode="replicate")
+    offsets = set()
+    for sample in range(64):
+        matches = [
+            (row, column)
+            for row in range(5)
+            for column in range(5)
+            if torch.equal(shifted[sample].flatten(0, 1), padded[sample, :, row : row + size, column : column + size])
+        ]
+        assert len(matches) == 1  # one crop of the edge-padded frames, the same at every time step
+        offsets.update(matches)
+    assert len(offsets) > 10  # the offsets differ between samples (25 possible)
+
+    observations = {IMAGE_KEY: torch.rand(4, frames, *IMAGE_SHAPE)}
+    encoder.eval()
+    assert torch.equal(encoder(observations), encoder(observations))
+    encoder.train()
+    assert not torch.equal(encoder(observations), encoder(observations))
+
+
 def test_state_is_used_only_when_asked(text_encoder):
     torch.manual_seed(0)
     policy = SkillDiffuserPolicy(tiny_config(text_encoder, use_state=True))
@@ -474,6 +502,8 @@ def test_wrong_number_of_frames_is_a_clear_error(policy):
         ({"unet_dim_mults": ()}, "unet_dim_mults"),
         ({"unet_dim_mults": (1, 0)}, "unet_dim_mults"),
         ({"image_encoder_keypoints": 0}, "image_encoder_keypoints"),
+        ({"image_random_shift": -1}, "image_random_shift"),
+        ({"image_random_shift": 8}, "image_random_shift"),
     ],
 )
 def test_config_rejects_inconsistent_values(text_encoder, overrides, message):
