@@ -12,7 +12,7 @@
 """
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import torch
 from lerobot.datasets.factory import resolve_delta_timestamps
@@ -28,30 +28,30 @@ from .skill_statistics import skill_instruction_purity
 
 @dataclass
 class TaskPlanQuality:
-    """The plan-quality ratios on one instruction's chunks, against that instruction's own mean
-    action: 1 means the plans say no more than which task it is. NaN where the instruction's
-    actions never vary (its mean action is already exact)."""
+    """The plan-quality ratios of a set of chunks against the mean action of those chunks.
 
-    plan: float
-    first_action: float
-    inverse_dynamics: float
-    chunks: int
+    Per instruction, 1 means the plans say no more than which task it is. NaN where the chunks'
+    actions never vary (their mean action is already exact).
+    """
 
-
-@dataclass
-class PlanQuality:
     # MSE of the planned actions / MSE of the mean action, over every action of every plan.
     plan: float
     # The same for the first action of each plan, the one a rollout executes first.
     first_action: float
     # The same for actions decoded by the inverse dynamics from the true latent states.
     inverse_dynamics: float
+    chunks: int
+
+
+@dataclass
+class PlanQuality(TaskPlanQuality):
+    """The ratios over all chunks, the skills' informativeness, and the ratios per instruction."""
+
     # Mutual information (nats) between the eval-mode skill and the instruction.
     skill_task_mutual_information: float
     # Distinct skills chosen.
     skills_used: int
-    chunks: int
-    # The same ratios per instruction, each against its own mean action.
+    # The ratios per instruction, each against its own mean action.
     per_task: dict[str, TaskPlanQuality]
 
 
@@ -114,12 +114,9 @@ def _quality(out: _PlanOutputs) -> PlanQuality:
         per_task[task] = _ratios(out.planned[chunks], out.decoded[chunks], out.target[chunks], out.valid[chunks])
     purity = skill_instruction_purity(out.skills, out.tasks)
     return PlanQuality(
-        plan=overall.plan,
-        first_action=overall.first_action,
-        inverse_dynamics=overall.inverse_dynamics,
+        **asdict(overall),
         skill_task_mutual_information=purity.mutual_information,
         skills_used=len(set(out.skills)),
-        chunks=overall.chunks,
         per_task=per_task,
     )
 

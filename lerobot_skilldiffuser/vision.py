@@ -119,7 +119,6 @@ class ObservationEncoder(nn.Module):
         self.state_embedding = (
             nn.Linear(config.robot_state_feature.shape[0], config.hidden_dim) if config.use_state else None
         )
-        self.random_shift = config.image_random_shift
 
     def _shift_per_sample(self, images: Tensor, batch_size: int) -> Tensor:
         """Frames ((B T), C, S, S) shifted by one random offset per sample, the same at every time step.
@@ -127,7 +126,7 @@ class ObservationEncoder(nn.Module):
         By hand rather than torchvision's RandomCrop, which draws one crop per call: a call per
         sample took 100 ms for a batch of 32 (8 frames each, 32 px), this indexing 6 ms.
         """
-        shift, size = self.random_shift, images.shape[-1]
+        shift, size = self.config.image_random_shift, images.shape[-1]
         stacks = rearrange(images, "(b t) c h w -> b (t c) h w", b=batch_size)
         padded = F.pad(stacks, (shift, shift, shift, shift), mode="replicate")  # (B, T C, S + 2s, S + 2s)
         offsets = torch.randint(0, 2 * shift + 1, (batch_size, 2), device=images.device)  # (B, 2): row, column
@@ -146,7 +145,7 @@ class ObservationEncoder(nn.Module):
             images = rearrange(batch[key], "b t c h w -> (b t) c h w")
             if images.shape[-2:] != (size, size):
                 images = F.interpolate(images, size=(size, size), mode="bilinear", antialias=True)
-            if self.training and self.random_shift > 0:
+            if self.training and self.config.image_random_shift > 0:
                 images = self._shift_per_sample(images, batch_size)
             features = self.image_encoders[_module_key(key)](images)  # (B*T, hidden)
             features = rearrange(features, "(b t) d -> b t d", b=batch_size)
