@@ -23,6 +23,7 @@ import PIL.Image
 import pyarrow as pa
 import pyarrow.parquet as pq
 from lerobot.datasets.compute_stats import (
+    aggregate_stats,
     auto_downsample_height_width,
     compute_episode_stats,
     get_feature_stats,
@@ -30,9 +31,10 @@ from lerobot.datasets.compute_stats import (
 )
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.datasets.feature_utils import get_hf_features_from_features
-from lerobot.datasets.io_utils import get_file_size_in_mb
+from lerobot.datasets.io_utils import get_file_size_in_mb, write_info, write_stats
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.datasets.utils import update_chunk_file_indices
+from lerobot.utils.utils import flatten_dict
 
 from dataset_conversion.output import WRITE_ONLY_VIDEO_BACKEND
 
@@ -144,18 +146,39 @@ class EpisodeWriter:
             for key in self.meta.features
         }
         location = self._write_data(columns, length)
-        self.meta.save_episode(
+        self._save_episode_metadata(
             episode_index,
             length,
-            [task],
+            task,
             stats,
             {**location, "dataset_from_index": first_frame, "dataset_to_index": first_frame + length},
         )
 
     def finalize(self) -> None:
-        """Close the data file and flush lerobot's metadata. Idempotent."""
+        """Close the data file, write info.json and stats.json, flush lerobot's metadata. Idempotent."""
         self._close_data_file()
+        write_info(self.meta.info, self.meta.root)
+        if self.meta.stats is not None:
+            write_stats(self.meta.stats, self.meta.root)
         self.meta.finalize()
+
+    def _save_episode_metadata(
+        self, episode_index: int, length: int, task: str, stats: dict[str, dict], location: dict[str, int]
+    ) -> None:
+        """`LeRobotDatasetMetadata.save_episode` without its two JSON writes, which `finalize` makes once.
+
+        lerobot rewrites info.json and stats.json after every episode: about a tenth of a LOReL
+        worker's time (1,900 writes per 950 episodes, in a cProfile of 2026-12-17). Nothing reads a
+        dataset before it is finalized, so the counts and statistics stay in memory until then.
+        """
+        episode = {"episode_index": episode_index, "tasks": [task], "length": length, **location}
+        self.meta._save_episode_metadata(episode | flatten_dict({"stats": stats}))
+        info = self.meta.info
+        info.total_episodes += 1
+        info.total_frames += length
+        info.total_tasks = len(self.meta.tasks)
+        info.splits = {"train": f"0:{info.total_episodes}"}
+        self.meta.stats = stats if self.meta.stats is None else aggregate_stats([self.meta.stats, stats])
 
     def _write_data(self, columns: dict[str, np.ndarray], length: int) -> dict[str, int]:
         if self._writer is not None and self._file_is_full(length):

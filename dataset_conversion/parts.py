@@ -155,9 +155,12 @@ def convert_parts(work_dir: Path, parts: Sequence[Part], write_part: PartWriter,
                 run_part(part)
                 progress.update()
         else:
-            # Spawned, not forked: this process may hold torch's threads. Workers ignore Ctrl-C; the
-            # pool is terminated on the way out, so only this process reports the interruption.
-            context = multiprocessing.get_context("spawn")
+            # Forked from a fork server, not from this process (which may hold torch's threads): the
+            # server imports the part writer's module (torch and lerobot, ~850 MB a process) once and
+            # its workers share those pages. Workers ignore Ctrl-C; the pool is terminated on the way
+            # out, so only this process reports the interruption.
+            context = multiprocessing.get_context("forkserver")
+            context.set_forkserver_preload([write_part.__module__])
             with context.Pool(min(workers, len(pending)), initializer=_ignore_sigint) as pool:
                 for _ in pool.imap_unordered(run_part, pending):
                     progress.update()
