@@ -11,7 +11,7 @@ from tiny_setup import LEROBOT_TRAIN, run_command
 CONFIGS = Path(__file__).parent.parent / "configs"
 
 
-@pytest.mark.parametrize("name", ["lorel_sawyer", "mt10", "mt10_cpu"])
+@pytest.mark.parametrize("name", ["lorel_sawyer", "mt10", "mt10_cpu", "lorel_cpu"])
 def test_skilldiffuser_config_trains_two_steps(name, trained, text_encoder, tmp_path):
     config_path = CONFIGS / f"{name}.json"
     paper = json.loads(config_path.read_text())
