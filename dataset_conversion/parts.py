@@ -23,6 +23,7 @@ import functools
 import json
 import logging
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import shutil
 import signal
@@ -166,7 +167,19 @@ def convert_parts(work_dir: Path, parts: Sequence[Part], write_part: PartWriter,
                     progress.update()
                 pool.close()  # let the workers exit on their own; leaving the block terminates them
                 pool.join()
+            stop_fork_server()
     return [json.loads((_part_dir(parts_dir, part.index) / PART_REPORT).read_text()) for part in parts]
+
+
+def stop_fork_server() -> None:
+    """Stop this process's fork server, whose imports would otherwise stay in memory through the merge.
+
+    `multiprocessing` has no public call for it (the server lives until this process exits); its
+    `ForkServer._stop` is what CPython's own tests use. Without it (another Python) the server stays.
+    """
+    stop = getattr(multiprocessing.forkserver._forkserver, "_stop", None)
+    if stop is not None:
+        stop()
 
 
 def merge_parts(work_dir: Path, parts: Sequence[Part], reports: Sequence[dict], repo_id: str, root_name: str) -> Path:

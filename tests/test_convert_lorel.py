@@ -11,6 +11,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pandas as pd
+import psutil
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -21,7 +22,7 @@ from dataset_conversion.episode_writer import EpisodeWriter
 from dataset_conversion.lorel import FPS, SAWYER_ACTION_NAMES, SAWYER_STATE_NAMES, plan_episodes
 from dataset_conversion.lorel_hdf5 import to_uint8_image
 from dataset_conversion.output import REPORT_FILE
-from dataset_conversion.parts import PARTS_DIR, FrameCountError, work_dir_of
+from dataset_conversion.parts import PARTS_DIR, FrameCountError, merge_parts, work_dir_of
 from tiny_setup import LEROBOT_TRAIN, lerobot_train_args, run_command, tiny_policy_cli_args
 
 REPO_ID = "test/lorel"
@@ -527,6 +528,29 @@ def test_ctrl_c_keeps_the_finished_parts_and_other_options_start_over(tmp_path, 
     assert main(lorel_args(files, root, *IN_PARTS, "--max_episodes=5")) == 0
     assert "with other options" in capsys.readouterr().err
     assert LeRobotDataset(REPO_ID, root=root).meta.total_episodes == 5
+
+
+def test_the_workers_fork_server_is_stopped_before_the_merge(tmp_path, monkeypatch):
+    files = write_lorel_files(tmp_path, {"Text Description": LABELS * 2}, height=8, width=8)
+    servers_at_merge = []
+
+    def merge_and_record(*args, **kwargs):
+        servers_at_merge.append(_fork_servers())
+        return merge_parts(*args, **kwargs)
+
+    monkeypatch.setattr("dataset_conversion.lorel.merge_parts", merge_and_record)
+    assert main(lorel_args(files, tmp_path / "out", "--part_episodes=4", "--workers=2")) == 0
+    assert servers_at_merge == [[]]
+    assert LeRobotDataset(REPO_ID, root=tmp_path / "out").meta.total_episodes == 2 * len(KEPT)
+
+
+def _fork_servers() -> list[int]:
+    """Pids of the live `multiprocessing` fork servers started by this process."""
+    return [
+        child.pid
+        for child in psutil.Process().children()
+        if child.is_running() and child.status() != psutil.STATUS_ZOMBIE and "forkserver" in " ".join(child.cmdline())
+    ]
 
 
 def test_shards_aggregate_into_the_single_run_dataset(tmp_path):
