@@ -7,9 +7,10 @@ the PNG files (`embed_images`), then reads them a third time for its statistics.
 produces the same files from memory: the data parquet files with lerobot's schema (one row group
 per episode, rolled over at the dataset's `data_files_size_in_mb`), while everything else, the
 episode metadata, tasks, info.json and stats.json, is written by lerobot's own
-`LeRobotDatasetMetadata`; the episode statistics are computed by lerobot's `compute_episode_stats`
-and `get_feature_stats`, with lerobot's image sampling. `tests/test_episode_writer.py` checks that
-a dataset written here equals the one lerobot's own path writes from the same frames.
+`LeRobotDatasetMetadata`; the episode statistics are lerobot's: `compute_episode_stats` for the
+numeric features and, for the images, lerobot's image sampling and `RunningQuantileStats`, filled
+from pixel counts (`PixelStats`). `tests/test_episode_writer.py` checks that a dataset written here
+equals the one lerobot's own path writes from the same frames.
 """
 
 import io
@@ -23,10 +24,10 @@ import PIL.Image
 import pyarrow as pa
 import pyarrow.parquet as pq
 from lerobot.datasets.compute_stats import (
+    RunningQuantileStats,
     aggregate_stats,
     auto_downsample_height_width,
     compute_episode_stats,
-    get_feature_stats,
     sample_indices,
 )
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
@@ -44,6 +45,8 @@ LEROBOT_PNG_COMPRESS_LEVEL = 6
 # Episodes of metadata lerobot buffers before it writes them to meta/episodes/.
 METADATA_BUFFER_EPISODES = 100
 IMAGE_CHANNEL_SCALE = 255.0  # lerobot's image statistics are in [0, 1]
+UINT8_LEVELS = 256
+HISTOGRAM_PADDING = 1e-10  # RunningQuantileStats widens its first histogram's range by this on both sides
 # Columns lerobot fills in itself (LeRobotDataset.add_frame / save_episode).
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 IMAGE_FILE_NAME = "frame-{:06d}.png"  # the name lerobot's writer gives a frame's image
@@ -69,14 +72,59 @@ def encode_png(image: np.ndarray, compress_level: int) -> bytes:
     return buffer.getvalue()
 
 
+class PixelStats(RunningQuantileStats):
+    """lerobot's `RunningQuantileStats` of one batch of uint8 pixels, computed without sorting them.
+
+    For an image, lerobot's `get_feature_stats` feeds every sampled pixel, as a (pixels, channels)
+    float32 array, to `RunningQuantileStats.update`: six float32 reductions over the pixel axis
+    and, per channel, a histogram that sorts the pixels (about a quarter of a LOReL part's writing
+    time). `update_pixels` sets the same state from the channels' contiguous rows: the means as the
+    same sequential float32 sums (numpy reduces that axis one row after the other; `accumulate`
+    adds in the same order), and the histograms from counts of the 256 possible values, each
+    binned by the comparison `np.histogram` makes. The statistics (`get_statistics`, lerobot's) are
+    then lerobot's to the bit; `tests/test_episode_writer.py` compares them.
+    """
+
+    def update_pixels(self, pixels: np.ndarray) -> None:
+        """`pixels`: (channels, N) uint8, each row in the order lerobot's batch holds them."""
+        if self._count != 0:
+            raise ValueError("PixelStats takes one batch of pixels")
+        if pixels.dtype != np.uint8:
+            raise ValueError(f"PixelStats counts uint8 pixels, got {pixels.dtype}")
+        values = pixels.astype(np.float32)  # (C, N)
+        count = values.shape[1]
+        self._count = count
+        self._mean = np.add.accumulate(values, axis=1)[:, -1] / count
+        self._mean_of_squares = np.add.accumulate(values * values, axis=1)[:, -1] / count
+        self._min = pixels.min(axis=1).astype(np.float32)
+        self._max = pixels.max(axis=1).astype(np.float32)
+        # lerobot's bin edges, from the same float32 extremes.
+        self._bin_edges = [
+            np.linspace(self._min[i] - HISTOGRAM_PADDING, self._max[i] + HISTOGRAM_PADDING, self._num_quantile_bins + 1)
+            for i in range(len(values))
+        ]
+        levels = np.arange(UINT8_LEVELS, dtype=np.float32)
+        self._histograms = []
+        for channel, edges in zip(pixels, self._bin_edges, strict=True):
+            # np.histogram's bin of a value v: edges[k] <= v < edges[k + 1], the last bin closed.
+            bins = np.clip(np.searchsorted(edges, levels, side="right") - 1, 0, self._num_quantile_bins - 1)
+            level_counts = np.bincount(channel, minlength=UINT8_LEVELS)
+            self._histograms.append(np.bincount(bins, weights=level_counts, minlength=self._num_quantile_bins))
+
+
 def image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """lerobot's statistics of an image feature, (T, H, W, 3) uint8 frames, computed as `compute_episode_stats`
+    """lerobot's statistics of an image feature, (T, H, W, 3) uint8 frames, as `compute_episode_stats`
     computes them from image files: the same sampled frames, per channel, scaled to [0, 1]."""
     sampled = frames[sample_indices(len(frames))].transpose(0, 3, 1, 2)  # (S, 3, H, W)
     sampled = np.stack([auto_downsample_height_width(image) for image in sampled])
-    stats = get_feature_stats(sampled, axis=(0, 2, 3), keepdims=True)
+    channels = sampled.shape[1]
+    # lerobot's batch is (S, H, W, C) flattened to (S * H * W, C); its columns, as rows:
+    pixels = np.ascontiguousarray(sampled.transpose(1, 0, 2, 3)).reshape(channels, -1)
+    running = PixelStats()
+    running.update_pixels(pixels)
+    stats = running.get_statistics() | {"count": np.array([len(sampled)])}
     return {
-        name: value if name == "count" else np.squeeze(value / IMAGE_CHANNEL_SCALE, axis=0)
+        name: value if name == "count" else value.reshape(channels, 1, 1) / IMAGE_CHANNEL_SCALE
         for name, value in stats.items()
     }
 

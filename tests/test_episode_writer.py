@@ -4,11 +4,13 @@ import json
 
 import numpy as np
 import pandas as pd
+import PIL.Image
 import pytest
+from lerobot.datasets.compute_stats import compute_episode_stats
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from dataset_contents import dataset_contents
-from dataset_conversion.episode_writer import EpisodeWriter
+from dataset_conversion.episode_writer import EpisodeWriter, PixelStats, image_stats
 from dataset_conversion.output import WRITE_ONLY_VIDEO_BACKEND
 from dataset_conversion.parts import FrameCountError, check_episode_lengths
 
@@ -130,3 +132,46 @@ def test_episode_writer_refuses_videos_and_ragged_episodes(tmp_path):
         writer.add_episode({"action": frames["action"]}, task)
     with pytest.raises(ValueError, match="'action' has 29 frames, expected 30"):
         writer.add_episode({**frames, "action": frames["action"][:-1]}, task)
+
+
+def _lerobots_image_stats(frames: np.ndarray, directory) -> dict[str, np.ndarray]:
+    """lerobot's compute_episode_stats of an image feature, from the frames as PNG files."""
+    paths = []
+    for index, frame in enumerate(frames):
+        paths.append(str(directory / f"frame-{index:06d}.png"))
+        PIL.Image.fromarray(frame).save(paths[-1])
+    feature = {"dtype": "image", "shape": frames.shape[1:], "names": ["height", "width", "channels"]}
+    return compute_episode_stats({"image": paths}, {"image": feature})["image"]
+
+
+def _frame_sets() -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(1)
+    gradient = np.linspace(0, 255, 64)[None, None, :, None]
+    return {
+        "camera-like": (rng.integers(0, 30, (20, 64, 64, 3)) + gradient * 0.8).astype(np.uint8),
+        # channel sums above 2**24, where float32 sums round: the order of the additions matters
+        "bright": rng.integers(230, 256, (40, 64, 64, 3), dtype=np.uint8),
+        "constant": np.full((7, 16, 16, 3), 128, dtype=np.uint8),
+        "black and white": rng.choice(np.array([0, 255], dtype=np.uint8), (3, 8, 8, 3)),
+        "more frames than sampled": rng.integers(0, 256, (700, 8, 8, 3), dtype=np.uint8),
+        "downsampled": rng.integers(0, 256, (2, 320, 320, 3), dtype=np.uint8),
+    }
+
+
+@pytest.mark.parametrize("name", list(_frame_sets()))
+def test_image_stats_equal_lerobots_to_the_bit(name, tmp_path):
+    frames = _frame_sets()[name]
+    ours, lerobots = image_stats(frames), _lerobots_image_stats(frames, tmp_path)
+    assert list(ours) == list(lerobots)
+    for stat, value in lerobots.items():
+        assert ours[stat].dtype == value.dtype and ours[stat].shape == value.shape, stat
+        assert np.array_equal(ours[stat], value), stat
+
+
+def test_pixel_stats_take_one_batch_of_uint8_pixels():
+    with pytest.raises(ValueError, match="uint8"):
+        PixelStats().update_pixels(np.zeros((3, 10), dtype=np.float32))
+    stats = PixelStats()
+    stats.update_pixels(np.zeros((3, 10), dtype=np.uint8))
+    with pytest.raises(ValueError, match="one batch"):
+        stats.update_pixels(np.zeros((3, 10), dtype=np.uint8))
