@@ -77,7 +77,7 @@ class PixelStats(RunningQuantileStats):
 
     For an image, lerobot's `get_feature_stats` feeds every sampled pixel, as a (pixels, channels)
     float32 array, to `RunningQuantileStats.update`: six float32 reductions over the pixel axis
-    and, per channel, a histogram that sorts the pixels (about a quarter of a LOReL part's writing
+    and, per channel, a histogram that sorts the pixels (about a third of a LOReL part's writing
     time). `update_pixels` sets the same state from the channels' contiguous rows: the means as the
     same sequential float32 sums (numpy reduces that axis one row after the other; `accumulate`
     adds in the same order), and the histograms from counts of the 256 possible values, each

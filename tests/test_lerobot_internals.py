@@ -3,7 +3,7 @@ pyproject.toml) and checked here, so that an upgrade that moves one fails here a
 
 import inspect
 
-from lerobot.datasets import aggregate, io_utils
+from lerobot.datasets import aggregate, compute_stats, io_utils
 from lerobot.envs import configs as env_configs
 from lerobot.envs.metaworld import MetaworldEnv
 from lerobot.policies import pretrained
@@ -38,3 +38,13 @@ def test_lerobots_aggregation_embeds_images_through_the_function_the_merge_swaps
     # files with io_utils.to_parquet_with_hf_images, which looks `embed_images` up when it runs.
     assert aggregate.to_parquet_with_hf_images is io_utils.to_parquet_with_hf_images
     assert "embed_images(ds)" in inspect.getsource(io_utils.to_parquet_with_hf_images)
+
+
+def test_the_running_statistics_keep_the_state_pixel_stats_fills():
+    # episode_writer.PixelStats sets these attributes of lerobot's RunningQuantileStats in place of
+    # its `update`, and leaves the statistics to its `get_statistics`.
+    source = inspect.getsource(compute_stats.RunningQuantileStats)
+    for name in ("_count", "_mean", "_mean_of_squares", "_min", "_max", "_histograms", "_bin_edges"):
+        assert f"self.{name} = " in source, name
+    assert "_num_quantile_bins" in source
+
