@@ -47,4 +47,3 @@ def test_the_running_statistics_keep_the_state_pixel_stats_fills():
     for name in ("_count", "_mean", "_mean_of_squares", "_min", "_max", "_histograms", "_bin_edges"):
         assert f"self.{name} = " in source, name
     assert "_num_quantile_bins" in source
-
