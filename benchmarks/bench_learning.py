@@ -9,7 +9,8 @@ Everything goes through the real console scripts, in this order, each timed:
    and a few more episodes from another seed (held out, for the offline plan quality);
 2. `lerobot-train --config_path=configs/mt10_cpu.json` (SkillDiffuser) and
    `--config_path=configs/mt10_cpu_diffusion.json` (lerobot's diffusion policy, CPU-sized), on the
-   same data, with the same steps and batch size, once per seed;
+   same data, with the same steps and batch size (the configs' 3000; `HEADLINE_STEPS` at the
+   headline size), once per seed;
 3. `lerobot-eval --env.type=mt10` on each last checkpoint, the same episode seeds for every policy;
    with `--jobs=N`, stages 2 and 3 of different policies and seeds run side by side;
 4. for SkillDiffuser, `skilldiffuser-skills` (codes used, skill-instruction purity, the pictures) and
@@ -41,6 +42,9 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ITERATION_TASKS = "reach-v3,drawer-open-v3,button-press-topdown-v3"
 HEADLINE_TASKS = "mt10"
+# The headline size trains every policy this many steps instead of its config's 3000: ten tasks'
+# data in 3000 steps gave SkillDiffuser 38.5 +- 6.4% over 2 seeds, 6000 steps 53.0 +- 0.7% (README).
+HEADLINE_STEPS = 6000
 POLICY_CONFIGS = {
     "skilldiffuser": REPO_ROOT / "configs" / "mt10_cpu.json",
     "diffusion": REPO_ROOT / "configs" / "mt10_cpu_diffusion.json",
@@ -71,6 +75,9 @@ class LearningBenchmarkConfig:
     collect_seed: int = 123
     # lerobot-eval episodes per task.
     eval_episodes: int = 20
+    # Training steps of every policy (checkpointed at the last one); None: the configs' own steps
+    # for the iteration size, HEADLINE_STEPS for the headline size.
+    steps: int | None = None
     # "cpu" or "cuda".
     device: str = "cpu"
     # SkillDiffuser at the paper's sizes (configs/mt10.json) instead of configs/mt10_cpu.json.
@@ -97,12 +104,18 @@ class LearningBenchmarkConfig:
         unknown = [p for p in self.policies if p not in POLICY_CONFIGS]
         if unknown:
             raise ValueError(f"unknown --policies {unknown}; choose from {sorted(POLICY_CONFIGS)}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"--steps must be at least 1. Got {self.steps}")
         if self.jobs < 1 or self.threads < 1:
             raise ValueError(f"--jobs and --threads must be at least 1. Got {self.jobs=} and {self.threads=}")
 
     @property
     def task_list(self) -> str:
         return self.tasks or (ITERATION_TASKS if self.size == "iteration" else HEADLINE_TASKS)
+
+    @property
+    def train_steps(self) -> int | None:
+        return self.steps if self.steps is not None or self.size == "iteration" else HEADLINE_STEPS
 
     def policy_config(self, policy: str) -> Path:
         return PAPER_SIZE_CONFIGS.get(policy, POLICY_CONFIGS[policy]) if self.paper_size else POLICY_CONFIGS[policy]
@@ -176,6 +189,7 @@ class Stages:
     def train(self, policy: str, seed: int) -> None:
         repo_id, root = self.dataset("train")
         output_dir = self.run_dir(policy, seed) / "train"
+        steps = self.cfg.train_steps
         if output_dir.exists() and not self.checkpoint(policy, seed).exists():
             raise SystemExit(f"bench_learning: {output_dir} holds an unfinished run; delete it to retrain")
         self._timed(
@@ -184,6 +198,7 @@ class Stages:
                 str(BIN / "lerobot-train"), f"--config_path={self.cfg.policy_config(policy)}",
                 f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--output_dir={output_dir}",
                 f"--seed={seed}", f"--policy.device={self.cfg.device}",
+                *([] if steps is None else [f"--steps={steps}", f"--save_freq={steps}"]),
                 *shlex.split(getattr(self.cfg, f"{policy}_train_args")),
             ],
             self.checkpoint(policy, seed),
@@ -300,11 +315,13 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
         ]
         lines.append("| " + " | ".join(row) + " |")
     episodes = cfg.eval_episodes * len(cfg.seeds)
+    steps = f"{cfg.train_steps} training steps" if cfg.train_steps else "the configs' training steps"
     lines.append("")
     lines.append(
         f"Success in % ({cfg.eval_episodes} episodes per task and seed, seeds {cfg.seeds}: {episodes} episodes per "
         f"task and policy; mean ± standard deviation over seeds). Training data: {cfg.episodes_per_task} "
-        f"scripted-expert episodes per task at {stages.image_size} px. Device: {cfg.device}, {cfg.threads} threads."
+        f"scripted-expert episodes per task at {stages.image_size} px; {steps}. "
+        f"Device: {cfg.device}, {cfg.threads} threads."
     )
     return "\n".join(lines)
 
