@@ -1,6 +1,6 @@
 """The learning benchmark: does SkillDiffuser learn MT10, and does it match lerobot's diffusion policy?
 
-    python benchmarks/bench_learning.py                          # iteration: 3 tasks, < 45 min, 2 CPU cores
+    python benchmarks/bench_learning.py                          # iteration: 3 tasks, about 64 min on 2 CPU cores
     python benchmarks/bench_learning.py --size=headline --seeds=[0,1]   # the ten MT10 tasks (hours)
     python benchmarks/bench_learning.py --device=cuda --paper_size=true # on a GPU, paper-size SkillDiffuser
 
@@ -12,7 +12,7 @@ Everything goes through the real console scripts, in this order, each timed:
    same data, with the same steps and batch size (the configs' 3000; `HEADLINE_STEPS` at the
    headline size), once per seed;
 3. `lerobot-eval --env.type=mt10` on each last checkpoint, the same episode seeds for every policy;
-   with `--jobs=N`, stages 2 and 3 of different policies and seeds run side by side;
+   stages 2 and 3 of different policies and seeds run side by side (`--jobs`, 2 by default);
 4. for SkillDiffuser, `skilldiffuser-skills` (codes used, skill-instruction purity, the pictures) and
    the offline plan quality on the held-out episodes (`lerobot_skilldiffuser.diagnostics`);
 5. the time per action of `select_action` at batch 1 on `--threads` threads, amortized over the
@@ -86,11 +86,12 @@ class LearningBenchmarkConfig:
     skilldiffuser_train_args: str = ""
     # Extra lerobot-train flags for lerobot's diffusion policy.
     diffusion_train_args: str = ""
-    # Training-and-evaluation runs (one per policy and seed) that go side by side. Above 1 the
-    # training wall times in the table are shared ones. On 2 cores one run already keeps both
-    # busy (the training process and lerobot's data-loading worker), so 2 jobs save only the
-    # evaluations' idle core.
-    jobs: int = 1
+    # Training-and-evaluation runs (one per policy and seed) that go side by side; above 1 the
+    # training wall times in the table are shared ones. A training keeps about one core busy:
+    # lerobot's data-loading worker mostly waits (data_s 0.04-0.1 s a step against updt_s 0.4-1.0 s),
+    # and an evaluation runs in one process. On 2 cores SkillDiffuser trained 0.5 s a step alone
+    # and 0.65 s beside a diffusion training (2026-12-17), so 2 jobs finish about 1.5x sooner.
+    jobs: int = 2
     # Torch threads (OMP_NUM_THREADS) of every stage and of the time-per-action measurement.
     threads: int = 1
     # Collection workers.

@@ -1,0 +1,57 @@
+"""The learning benchmark's settings: its sizes' training steps, its checks and the commands it runs.
+
+The benchmark itself trains for an hour; these tests only build its commands (nothing is run).
+"""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_learning.py"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("bench_learning", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_sizes_train_their_steps(bench):
+    assert bench.LearningBenchmarkConfig().train_steps is None  # the configs' own steps
+    assert bench.LearningBenchmarkConfig(size="headline").train_steps == bench.HEADLINE_STEPS
+    assert bench.LearningBenchmarkConfig(size="headline", steps=10).train_steps == 10
+    assert bench.LearningBenchmarkConfig(steps=10).train_steps == 10
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"size": "huge"}, "--size"),
+        ({"policies": ["act"]}, "unknown --policies"),
+        ({"steps": 0}, "--steps"),
+        ({"jobs": 0}, "--jobs"),
+    ],
+)
+def test_bad_settings_are_refused(bench, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        bench.LearningBenchmarkConfig(**overrides)
+
+
+def test_training_command_puts_the_size_steps_before_the_users_flags(bench, tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    cfg = bench.LearningBenchmarkConfig(
+        size="headline", output_dir=tmp_path, skilldiffuser_train_args="--steps=7 --policy.unet_dim=16"
+    )
+    bench.Stages(cfg).train("skilldiffuser", seed=3)
+    (argv,) = commands
+    assert Path(argv[0]).name == "lerobot-train"
+    assert f"--config_path={bench.POLICY_CONFIGS['skilldiffuser']}" in argv
+    assert "--seed=3" in argv
+    # lerobot-train (draccus) takes the last of repeated flags: the user's --steps=7 wins.
+    assert argv[-2:] == ["--steps=7", "--policy.unet_dim=16"]
+    assert argv.index(f"--steps={bench.HEADLINE_STEPS}") < argv.index("--steps=7")
+    assert f"--save_freq={bench.HEADLINE_STEPS}" in argv
