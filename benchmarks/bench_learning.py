@@ -88,7 +88,7 @@ class LearningBenchmarkConfig:
     diffusion_train_args: str = ""
     # Training-and-evaluation runs (one per policy and seed) that go side by side; above 1 the
     # training wall times in the table are shared ones. A training keeps about one core busy:
-    # lerobot's data-loading worker mostly waits (data_s 0.04-0.1 s a step against updt_s 0.4-1.0 s),
+    # lerobot's data-loading worker mostly waits (data_s 0.04-0.1 s a step against updt_s 0.4-1.3 s),
     # and an evaluation runs in one process. On 2 cores SkillDiffuser trained 0.5 s a step alone
     # and 0.65 s beside a diffusion training (2026-12-17), so 2 jobs finish about 1.5x sooner.
     jobs: int = 2

@@ -4,8 +4,10 @@ The benchmark itself trains for an hour; these tests only build its commands (no
 """
 
 import importlib.util
+from dataclasses import dataclass
 from pathlib import Path
 
+import draccus
 import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_learning.py"
@@ -51,7 +53,15 @@ def test_training_command_puts_the_size_steps_before_the_users_flags(bench, tmp_
     assert Path(argv[0]).name == "lerobot-train"
     assert f"--config_path={bench.POLICY_CONFIGS['skilldiffuser']}" in argv
     assert "--seed=3" in argv
-    # lerobot-train (draccus) takes the last of repeated flags: the user's --steps=7 wins.
+    # lerobot-train parses with draccus, which takes the last of repeated flags (checked below).
     assert argv[-2:] == ["--steps=7", "--policy.unet_dim=16"]
     assert argv.index(f"--steps={bench.HEADLINE_STEPS}") < argv.index("--steps=7")
     assert f"--save_freq={bench.HEADLINE_STEPS}" in argv
+
+
+def test_draccus_takes_the_last_of_repeated_flags():
+    @dataclass
+    class Steps:
+        steps: int = 1
+
+    assert draccus.parse(config_class=Steps, args=["--steps=6000", "--steps=7"]).steps == 7
