@@ -82,6 +82,8 @@ class LearningBenchmarkConfig:
     device: str = "cpu"
     # SkillDiffuser at the paper's sizes (configs/mt10.json) instead of configs/mt10_cpu.json.
     paper_size: bool = False
+    # Frame size of the data, the envs and SkillDiffuser's `policy.image_size`; None: its config's.
+    image_size: int | None = None
     # Extra lerobot-train flags for SkillDiffuser (an ablation), e.g. "--policy.prediction_type=epsilon".
     skilldiffuser_train_args: str = ""
     # Extra lerobot-train flags for lerobot's diffusion policy.
@@ -107,6 +109,8 @@ class LearningBenchmarkConfig:
             raise ValueError(f"unknown --policies {unknown}; choose from {sorted(POLICY_CONFIGS)}")
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"--steps must be at least 1. Got {self.steps}")
+        if self.image_size is not None and self.image_size < 1:
+            raise ValueError(f"--image_size must be at least 1. Got {self.image_size}")
         if self.jobs < 1 or self.threads < 1:
             raise ValueError(f"--jobs and --threads must be at least 1. Got {self.jobs=} and {self.threads=}")
 
@@ -153,7 +157,7 @@ class Stages:
         self.timings_lock = threading.Lock()  # stages of different runs finish in worker threads
         # The frame size of the data and the envs: SkillDiffuser's `policy.image_size`, as in the issue's
         # protocol; lerobot's diffusion policy takes the frames as they come (and resizes them itself).
-        self.image_size = policy_image_size(cfg.policy_config("skilldiffuser"))
+        self.image_size = cfg.image_size or policy_image_size(cfg.policy_config("skilldiffuser"))
 
     def _timed(self, name: str, argv: list[str], done: Path) -> None:
         if done.exists() and name in self.timings:
@@ -200,6 +204,7 @@ class Stages:
                 f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--output_dir={output_dir}",
                 f"--seed={seed}", f"--policy.device={self.cfg.device}",
                 *([] if steps is None else [f"--steps={steps}", f"--save_freq={steps}"]),
+                *([f"--policy.image_size={self.image_size}"] if policy == "skilldiffuser" else []),
                 *shlex.split(getattr(self.cfg, f"{policy}_train_args")),
             ],
             self.checkpoint(policy, seed),

@@ -35,6 +35,7 @@ def test_sizes_train_their_steps(bench):
         ({"policies": ["act"]}, "unknown --policies"),
         ({"steps": 0}, "--steps"),
         ({"jobs": 0}, "--jobs"),
+        ({"image_size": 0}, "--image_size"),
     ],
 )
 def test_bad_settings_are_refused(bench, overrides, message):
@@ -65,3 +66,20 @@ def test_draccus_takes_the_last_of_repeated_flags():
         steps: int = 1
 
     assert draccus.parse(config_class=Steps, args=["--steps=6000", "--steps=7"]).steps == 7
+
+
+def test_image_size_sets_the_data_the_policy_and_the_env(bench, tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, image_size=48))
+    stages.collect("train", episodes=2, seed=0)
+    stages.train("skilldiffuser", seed=0)
+    stages.train("diffusion", seed=0)
+    stages.evaluate("skilldiffuser", seed=0)
+    collect, train_skilldiffuser, train_diffusion, evaluate = commands
+    assert "--image_size=48" in collect
+    assert "--policy.image_size=48" in train_skilldiffuser
+    assert not any(flag.startswith("--policy.image_size") for flag in train_diffusion)  # it resizes itself
+    assert "--env.image_size=48" in evaluate
+    default = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path / "default"))
+    assert default.image_size == bench.policy_image_size(bench.POLICY_CONFIGS["skilldiffuser"])
