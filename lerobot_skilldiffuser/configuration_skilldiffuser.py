@@ -122,6 +122,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
             networks.
         inverse_dynamics_hidden_dims: Hidden widths of the inverse-dynamics MLP.
         diffusion_loss_weight: lambda in commitment + lambda * diffusion + inverse dynamics.
+        behavior_cloning_loss_weight: Weight of an auxiliary loss (0: off, as in the paper): an MLP
+            of `inverse_dynamics_hidden_dims` predicts each action from its current latent state
+            alone. Inverse dynamics can decode an action from the hand's motion between two
+            latents without the latent showing where the hand should go (reach's goal); this
+            loss asks the encoder for that. Training only: actions still come from the plan.
         plan_quality_every / plan_quality_batch_size: Every this many training steps (0: never),
             sample plans for the first chunks of the batch and log the plan quality, the first
             action's plan quality and the skill-task mutual information (see `diagnostics`). Keep it
@@ -207,6 +212,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
 
     # Loss.
     diffusion_loss_weight: float = 0.005
+    behavior_cloning_loss_weight: float = 0.0
 
     # Plan quality logged during training (0: never), on this many chunks of the batch.
     plan_quality_every: int = 500
@@ -282,6 +288,10 @@ class SkillDiffuserConfig(PreTrainedConfig):
             raise ValueError(f"`prediction_type` must be one of {PREDICTION_TYPES}. Got {self.prediction_type=}")
         if not 0.0 <= self.codebook_dead_code_ratio < 1.0:
             raise ValueError(f"`codebook_dead_code_ratio` must be in [0, 1). Got {self.codebook_dead_code_ratio=}")
+        if self.behavior_cloning_loss_weight < 0.0:
+            raise ValueError(
+                f"`behavior_cloning_loss_weight` must be at least 0. Got {self.behavior_cloning_loss_weight=}"
+            )
         if not 0.0 <= self.condition_dropout < 1.0:
             raise ValueError(f"`condition_dropout` must be in [0, 1). Got {self.condition_dropout=}")
         if self.num_skills < 2:

@@ -168,8 +168,13 @@ class SkillDiffuserModel(nn.Module):
         self.skill_predictor = SkillPredictor(config, text_dim=self.text_encoder.hidden_size)
         self.codebook = SkillCodebook(config)
         self.planner = SkillConditionedPlanner(config)
-        self.inverse_dynamics = make_mlp(
-            [2 * config.hidden_dim, *config.inverse_dynamics_hidden_dims, config.action_feature.shape[0]]
+        action_dim = config.action_feature.shape[0]
+        self.inverse_dynamics = make_mlp([2 * config.hidden_dim, *config.inverse_dynamics_hidden_dims, action_dim])
+        # Training only (see `behavior_cloning_loss_weight`): each action from its current latent alone.
+        self.behavior_cloning_head = (
+            make_mlp([config.hidden_dim, *config.inverse_dynamics_hidden_dims, action_dim])
+            if config.behavior_cloning_loss_weight > 0
+            else None
         )
         # The EMA copy that plans: every trained network, not the planner alone. The planner's
         # targets are the encoder's latents, which move as the encoder trains; a planner averaged
@@ -192,8 +197,13 @@ class SkillDiffuserModel(nn.Module):
             {"params": _trainable(self.planner)},
             {"params": _trainable(self.observation_encoder), "lr": config.observation_encoder_lr},
             {"params": _trainable(self.skill_predictor, self.codebook), "lr": config.skill_predictor_lr},
-            {"params": _trainable(self.inverse_dynamics), "lr": config.inverse_dynamics_lr},
+            {"params": _trainable(*self.action_heads), "lr": config.inverse_dynamics_lr},
         ]
+
+    @property
+    def action_heads(self) -> list[nn.Module]:
+        """The networks that decode actions from latents: inverse dynamics, and the cloning head when on."""
+        return [head for head in (self.inverse_dynamics, self.behavior_cloning_head) if head is not None]
 
     # Latent states and skills.
 
@@ -281,6 +291,11 @@ class SkillDiffuserModel(nn.Module):
             "inverse_dynamics_loss": inverse_dynamics_loss.item(),
             **self.codebook.usage(indices),
         }
+        if self.behavior_cloning_head is not None:
+            cloned_actions = self.behavior_cloning_head(latents[:, :-1])  # (B, H - 1, action_dim)
+            behavior_cloning_loss = _masked_mse(cloned_actions, batch[ACTION], action_is_pad)
+            loss = loss + config.behavior_cloning_loss_weight * behavior_cloning_loss
+            info["behavior_cloning_loss"] = behavior_cloning_loss.item()
         # `planner_ema_step` counts the optimizer steps before this one: probing on the last step of
         # each `plan_quality_every` lands the numbers in lerobot-train's log of that step.
         step = int(self.planner_ema_step)

@@ -290,6 +290,34 @@ def test_state_condition_trains_the_encoder_through_the_planner(text_encoder):
     assert unconditioned.model.planner.state_mlp is None
 
 
+def test_behavior_cloning_trains_the_encoder_from_the_current_latent_alone(text_encoder):
+    assert SkillDiffuserPolicy(tiny_config(text_encoder)).model.behavior_cloning_head is None  # the paper's
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, behavior_cloning_loss_weight=0.5))
+    model = policy.model
+    batch = training_batch(policy.config)
+    head_inputs = []
+    model.behavior_cloning_head.register_forward_pre_hook(lambda module, args: head_inputs.append(args[0]))
+    policy.eval()  # no codebook update, so that both forwards see the same model
+    torch.manual_seed(1)  # and the same diffusion noise
+    loss, info = policy.forward(batch)
+    (latents,) = head_inputs
+    assert latents.shape == (BATCH, policy.config.horizon - 1, policy.config.hidden_dim)  # every action's state
+    policy.config.behavior_cloning_loss_weight = 0.0  # the same model, the term weighted out
+    torch.manual_seed(1)
+    loss_without, _ = policy.forward(batch)
+    assert float(loss - loss_without) == pytest.approx(0.5 * info["behavior_cloning_loss"], rel=1e-4)
+    model.zero_grad()
+    states = model.encode_states(model.observations_from_batch(batch))
+    model.behavior_cloning_head(model.to_latent(states)).sum().backward()
+    assert sum(p.grad.abs().sum() for p in model.observation_encoder.parameters()) > 0
+    assert all(p.grad is None for p in model.planner.parameters())  # actions still come from the plan alone
+    policy.config.behavior_cloning_loss_weight = 0.5
+    assert {id(p) for p in model.behavior_cloning_head.parameters()} <= {
+        id(p) for p in policy.get_optim_params()[-1]["params"]
+    }
+
+
 def test_padded_steps_do_not_enter_the_losses(policy):
     config = policy.config
     batch = training_batch(config)
@@ -504,6 +532,7 @@ def test_wrong_number_of_frames_is_a_clear_error(policy):
         ({"image_encoder_keypoints": 0}, "image_encoder_keypoints"),
         ({"image_random_shift": -1}, "image_random_shift"),
         ({"image_random_shift": 8}, "image_random_shift"),
+        ({"behavior_cloning_loss_weight": -0.1}, "behavior_cloning_loss_weight"),
     ],
 )
 def test_config_rejects_inconsistent_values(text_encoder, overrides, message):
