@@ -123,10 +123,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
         inverse_dynamics_hidden_dims: Hidden widths of the inverse-dynamics MLP.
         diffusion_loss_weight: lambda in commitment + lambda * diffusion + inverse dynamics.
         behavior_cloning_loss_weight: Weight of an auxiliary loss (0: off, as in the paper): an MLP
-            of `inverse_dynamics_hidden_dims` predicts each action from its current latent state
-            alone. Inverse dynamics can decode an action from the hand's motion between two
-            latents without the latent showing where the hand should go (reach's goal); this
-            loss asks the encoder for that. Training only: actions still come from the plan.
+            of `inverse_dynamics_hidden_dims` predicts the chunk's `horizon - 1` actions from its
+            first latent state alone, as lerobot's diffusion and ACT policies predict action
+            chunks. Inverse dynamics needs only what separates one action from the next; a
+            chunk's later actions depend on where the hand is going (reach's goal), and this loss
+            asks the encoder to show it. Training only: actions still come from the plan.
         plan_quality_every / plan_quality_batch_size: Every this many training steps (0: never),
             sample plans for the first chunks of the batch and log the plan quality, the first
             action's plan quality and the skill-task mutual information (see `diagnostics`). Keep it

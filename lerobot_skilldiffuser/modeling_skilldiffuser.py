@@ -170,9 +170,12 @@ class SkillDiffuserModel(nn.Module):
         self.planner = SkillConditionedPlanner(config)
         action_dim = config.action_feature.shape[0]
         self.inverse_dynamics = make_mlp([2 * config.hidden_dim, *config.inverse_dynamics_hidden_dims, action_dim])
-        # Training only (see `behavior_cloning_loss_weight`): each action from its current latent alone.
+        # Training only (see `behavior_cloning_loss_weight`): a chunk's actions from its first latent alone.
         self.behavior_cloning_head = (
-            make_mlp([config.hidden_dim, *config.inverse_dynamics_hidden_dims, action_dim])
+            nn.Sequential(
+                make_mlp([config.hidden_dim, *config.inverse_dynamics_hidden_dims, (config.horizon - 1) * action_dim]),
+                nn.Unflatten(-1, (config.horizon - 1, action_dim)),
+            )
             if config.behavior_cloning_loss_weight > 0
             else None
         )
@@ -292,7 +295,7 @@ class SkillDiffuserModel(nn.Module):
             **self.codebook.usage(indices),
         }
         if self.behavior_cloning_head is not None:
-            cloned_actions = self.behavior_cloning_head(latents[:, :-1])  # (B, H - 1, action_dim)
+            cloned_actions = self.behavior_cloning_head(latents[:, 0])  # (B, H - 1, action_dim)
             behavior_cloning_loss = _masked_mse(cloned_actions, batch[ACTION], action_is_pad)
             loss = loss + config.behavior_cloning_loss_weight * behavior_cloning_loss
             info["behavior_cloning_loss"] = behavior_cloning_loss.item()

@@ -290,7 +290,7 @@ def test_state_condition_trains_the_encoder_through_the_planner(text_encoder):
     assert unconditioned.model.planner.state_mlp is None
 
 
-def test_behavior_cloning_trains_the_encoder_from_the_current_latent_alone(text_encoder):
+def test_behavior_cloning_predicts_the_chunk_from_its_first_latent_and_trains_the_encoder(text_encoder):
     assert SkillDiffuserPolicy(tiny_config(text_encoder)).model.behavior_cloning_head is None  # the paper's
     torch.manual_seed(0)
     policy = SkillDiffuserPolicy(tiny_config(text_encoder, behavior_cloning_loss_weight=0.5))
@@ -301,15 +301,16 @@ def test_behavior_cloning_trains_the_encoder_from_the_current_latent_alone(text_
     policy.eval()  # no codebook update, so that both forwards see the same model
     torch.manual_seed(1)  # and the same diffusion noise
     loss, info = policy.forward(batch)
-    (latents,) = head_inputs
-    assert latents.shape == (BATCH, policy.config.horizon - 1, policy.config.hidden_dim)  # every action's state
+    (first_latents,) = head_inputs
+    assert first_latents.shape == (BATCH, policy.config.hidden_dim)  # the chunk's current state alone
+    assert model.behavior_cloning_head(first_latents).shape == batch["action"].shape
     policy.config.behavior_cloning_loss_weight = 0.0  # the same model, the term weighted out
     torch.manual_seed(1)
     loss_without, _ = policy.forward(batch)
     assert float(loss - loss_without) == pytest.approx(0.5 * info["behavior_cloning_loss"], rel=1e-4)
     model.zero_grad()
     states = model.encode_states(model.observations_from_batch(batch))
-    model.behavior_cloning_head(model.to_latent(states)).sum().backward()
+    model.behavior_cloning_head(model.to_latent(states[:, -1])).sum().backward()
     assert sum(p.grad.abs().sum() for p in model.observation_encoder.parameters()) > 0
     assert all(p.grad is None for p in model.planner.parameters())  # actions still come from the plan alone
     policy.config.behavior_cloning_loss_weight = 0.5
