@@ -1,0 +1,227 @@
+"""Where does a policy's closed loop part from the scripted expert? On-policy agreement on an MT10 task.
+
+    python benchmarks/probe_expert_agreement.py --checkpoint=RUN/checkpoints/last/pretrained_model --task=reach-v3
+    python benchmarks/probe_expert_agreement.py --checkpoint=... --training_data=outputs/bench_learning/data/train
+
+Rolls a trained lerobot policy (SkillDiffuser, or any other type, lerobot's diffusion policy included)
+out on one MT10 task, observed exactly as `--env.type=mt10` observes it (the benchmark's camera and
+rendering), and at every state the policy visits asks metaworld's scripted expert for that task (the
+one that made the demos) what it would do there. Per window of env steps it prints how well the
+policy's hand motion agrees with the expert's (the cosine of their xyz parts, and their norms) and
+the task's own distance `obj_to_target` (for reach, the hand's distance to the goal); per episode,
+success and the closest approach. The offline plan quality scores a policy on the demos' states; this
+scores it on the states its own actions lead to, which is where a closed loop fails.
+
+The reset seeds are the benchmark's evaluation seeds (from 100000, as `bench_learning.py` evaluates) by
+default; `--training_data=ROOT` takes the seeds of that dataset's own episodes of the task instead
+(from its `conversion_report.json`), so that the policy is rolled out on goals it was trained on.
+"""
+
+import itertools
+import json
+import statistics
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+import numpy as np
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.factory import make_env_pre_post_processors
+from lerobot.envs.metaworld import TASK_POLICY_MAPPING
+from lerobot.envs.utils import preprocess_observation
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.utils.constants import ACTION
+from lerobot.utils.random_utils import set_seed
+
+from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
+from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
+from lerobot_skilldiffuser.envs.mt10_tasks import MAX_EPISODE_STEPS, instruction
+
+EVAL_SEED = 100_000  # bench_learning.py's first evaluation seed (lerobot-eval --seed)
+HAND_MOTION = slice(0, 3)  # the xyz part of a Meta-World action; the 4th is the gripper
+DISTANCE_KEY = "obj_to_target"  # metaworld's step info: the task's distance to its goal (reach: hand to goal)
+TASK_KEY = "task"  # the instruction's key in a policy batch, as lerobot-eval passes it
+
+# An actor maps the current frames (B, S, S, 3) uint8 and agent_pos (B, 4) to actions (B, 4).
+Actor = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass
+class ProbeConfig:
+    checkpoint: Path | None = None
+    task: str = "reach-v3"
+    image_size: int = 32
+    episodes: int = 10
+    # A converted MT10 dataset: roll out from its own episodes' seeds of `task` instead of the eval seeds.
+    training_data: Path | None = None
+    max_steps: int = MAX_EPISODE_STEPS
+    # Edges of the windows of env steps the agreement is averaged over.
+    windows: list[int] = field(default_factory=lambda: [0, 7, 25, 50, 100, 200, MAX_EPISODE_STEPS])
+    seed: int = 0  # the policy's sampling noise
+
+    def __post_init__(self):
+        if self.checkpoint is None:
+            raise ValueError("Give the policy to probe: --checkpoint=RUN/checkpoints/last/pretrained_model")
+        if self.task not in TASK_POLICY_MAPPING:
+            raise ValueError(f"No scripted expert for task {self.task!r}; metaworld has one for each v3 task.")
+        if self.episodes < 1 or self.image_size < 1 or not 1 <= self.max_steps <= MAX_EPISODE_STEPS:
+            raise ValueError(f"--episodes and --image_size must be positive, --max_steps in [1, {MAX_EPISODE_STEPS}].")
+        if len(self.windows) < 2 or self.windows != sorted(self.windows):
+            raise ValueError(f"--windows must be at least two increasing step edges, got {self.windows}.")
+
+
+@dataclass
+class Episode:
+    seed: int
+    success: bool
+    distances: np.ndarray  # (T,) the task's obj_to_target after each action
+    policy_motion: np.ndarray  # (T, 3) the policy's hand motion
+    expert_motion: np.ndarray  # (T, 3) the expert's hand motion at the same states
+
+
+def training_seeds(dataset_root: Path, task: str, episodes: int) -> list[int]:
+    """The env seeds of the first `episodes` episodes of `task` in a converted MT10 dataset."""
+    report_path = dataset_root / "conversion_report.json"
+    if not report_path.exists():
+        raise FileNotFoundError(f"{report_path} not found: --training_data takes a `skilldiffuser-convert mt10` root.")
+    seeds = [episode["seed"] for episode in json.loads(report_path.read_text())["episodes"] if episode["task"] == task]
+    if not seeds:
+        raise ValueError(f"{dataset_root} holds no episode of {task}.")
+    return seeds[:episodes]
+
+
+def rollouts(act: Actor, task: str, image_size: int, seeds: list[int], max_steps: int) -> list[Episode]:
+    """One episode per seed, all stepped together (the actor sees the whole batch at every step).
+
+    An episode ends at success or after `max_steps` actions; an ended env is not stepped again, and
+    the actor keeps seeing its last frame, so that a batched policy's per-env history stays aligned.
+    """
+    envs = [make_env(task, image_size) for _ in seeds]
+    expert = TASK_POLICY_MAPPING[task]()
+    raw = [reset_env(env, seed) for env, seed in zip(envs, seeds, strict=True)]
+    frames = [observe(env, observation) for env, observation in zip(envs, raw, strict=True)]
+    records: list[list[tuple]] = [[] for _ in seeds]
+    alive = np.ones(len(seeds), dtype=bool)
+    success = np.zeros(len(seeds), dtype=bool)
+    with warnings.catch_warnings():
+        # Experts warn whenever an action exceeds [-1, 1]; only their direction and size are compared.
+        warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
+        for _ in range(max_steps):
+            actions = act(np.stack([f.image for f in frames]), np.stack([f.agent_pos for f in frames]))
+            for i in np.flatnonzero(alive):
+                expert_action = np.clip(expert.get_action(raw[i]), -1.0, 1.0)
+                raw[i], _, _, _, info = envs[i].step(actions[i].astype(np.float32))
+                frames[i] = observe(envs[i], raw[i])
+                records[i].append((float(info[DISTANCE_KEY]), actions[i, HAND_MOTION], expert_action[HAND_MOTION]))
+                success[i] = bool(info["success"])
+                alive[i] = not success[i]
+            if not alive.any():
+                break
+    for env in envs:
+        env.close()
+    return [
+        Episode(
+            seed=seed,
+            success=bool(success[i]),
+            distances=np.array([r[0] for r in records[i]]),
+            policy_motion=np.stack([r[1] for r in records[i]]),
+            expert_motion=np.stack([r[2] for r in records[i]]),
+        )
+        for i, seed in enumerate(seeds)
+    ]
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cosine of (N, 3) motions; 0 where either is zero."""
+    norms = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
+    return np.divide((a * b).sum(-1), norms, out=np.zeros_like(norms), where=norms > 0)
+
+
+def summarize(episodes: list[Episode], windows: list[int]) -> dict:
+    """Per window of env steps: agreement with the expert; per probe: success and closest approach."""
+    rows = []
+    for start, stop in itertools.pairwise(windows):
+        picked = [
+            (e.distances[start:stop], e.policy_motion[start:stop], e.expert_motion[start:stop]) for e in episodes
+        ]
+        picked = [p for p in picked if len(p[0])]
+        if not picked:
+            continue
+        distances, policy, expert = (np.concatenate(parts) for parts in zip(*picked, strict=True))
+        rows.append(
+            {
+                "steps": [start, stop],
+                "episodes_running": len(picked),
+                "cosine": float(cosine(policy, expert).mean()),
+                "policy_norm": float(np.linalg.norm(policy, axis=-1).mean()),
+                "expert_norm": float(np.linalg.norm(expert, axis=-1).mean()),
+                "distance": float(distances.mean()),
+            }
+        )
+    return {
+        "episodes": len(episodes),
+        "success_rate": float(np.mean([e.success for e in episodes])),
+        "closest_approach_median": statistics.median(float(e.distances.min()) for e in episodes),
+        "windows": rows,
+    }
+
+
+def policy_actor(checkpoint: Path, task: str, image_size: int) -> tuple[Actor, Callable[[], None]]:
+    """A checkpoint's policy as an actor, with its processors and the mt10 env's; and its reset."""
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    config.device = "cpu"
+    policy = get_policy_class(config.type).from_pretrained(checkpoint, config=config).eval()
+    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(checkpoint))
+    env_preprocessor, env_postprocessor = make_env_pre_post_processors(
+        MT10EnvConfig(task=task, image_size=image_size), config
+    )
+    text = instruction(task, "paper")
+
+    @torch.no_grad()
+    def act(images: np.ndarray, states: np.ndarray) -> np.ndarray:
+        observation = preprocess_observation({"pixels": images, "agent_pos": states})
+        batch = env_preprocessor({**observation, TASK_KEY: [text] * len(images)})
+        action = postprocessor(policy.select_action(preprocessor(batch)))
+        return env_postprocessor({ACTION: action})[ACTION].cpu().numpy()
+
+    return act, policy.reset
+
+
+def format_report(summary: dict, task: str, seeds_from: str) -> str:
+    headline = (
+        f"{task}, {summary['episodes']} episodes from {seeds_from}: success {100 * summary['success_rate']:.0f}%, "
+        f"median closest approach ({DISTANCE_KEY}) {summary['closest_approach_median']:.3f}"
+    )
+    lines = [
+        headline,
+        "",
+        "| env steps | episodes running | cosine to the expert's motion | policy norm | expert norm | distance |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in summary["windows"]:
+        lines.append(
+            f"| {row['steps'][0]}-{row['steps'][1]} | {row['episodes_running']} | {row['cosine']:.2f} | "
+            f"{row['policy_norm']:.2f} | {row['expert_norm']:.2f} | {row['distance']:.3f} |"
+        )
+    return "\n".join(lines)
+
+
+@draccus.wrap()
+def main(cfg: ProbeConfig) -> None:
+    torch.set_num_threads(1)
+    if cfg.training_data is not None:
+        seeds, seeds_from = training_seeds(cfg.training_data, cfg.task, cfg.episodes), "the training data's seeds"
+    else:
+        seeds, seeds_from = [EVAL_SEED + i for i in range(cfg.episodes)], f"eval seeds {EVAL_SEED}+"
+    act, reset = policy_actor(cfg.checkpoint, cfg.task, cfg.image_size)
+    set_seed(cfg.seed)
+    reset()
+    summary = summarize(rollouts(act, cfg.task, cfg.image_size, seeds, cfg.max_steps), cfg.windows)
+    print(format_report(summary, cfg.task, seeds_from))
+
+
+if __name__ == "__main__":
+    main()

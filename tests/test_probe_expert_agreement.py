@@ -1,0 +1,119 @@
+"""benchmarks/probe_expert_agreement.py: on-policy agreement with metaworld's scripted expert."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lerobot_skilldiffuser.envs.mt10_rendering import make_env, reset_env
+from tiny_setup import untrained_env_policy
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "probe_expert_agreement.py"
+TASK = "reach-v3"
+IMAGE_SIZE = 32
+SEEDS = [3, 4]
+REACH_GAIN = 5.0  # metaworld's reach-v3 expert: clip(5 * (goal - hand), -1, 1)
+SUCCESS_RADIUS_M = 0.05
+
+
+@pytest.fixture(scope="module")
+def probe():
+    spec = importlib.util.spec_from_file_location("probe_expert_agreement", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def reach_goals(seeds: list[int]) -> np.ndarray:
+    """(len(seeds), 3) reach-v3's goal of each reset seed, read from envs of our own."""
+    goals = []
+    for seed in seeds:
+        env = make_env(TASK, IMAGE_SIZE)
+        reset_env(env, seed)
+        goals.append(env._target_pos.copy())
+        env.close()
+    return np.stack(goals)
+
+
+def test_the_expert_itself_agrees_and_succeeds(probe):
+    """An actor that moves as reach's expert does (it is told the goals): cosine 1, every episode solved."""
+    goals = reach_goals(SEEDS)
+
+    def expert_like(images, states):
+        motion = np.clip(REACH_GAIN * (goals - states[:, :3]), -1.0, 1.0)
+        return np.concatenate([motion, np.zeros((len(states), 1))], axis=1)
+
+    episodes = probe.rollouts(expert_like, TASK, IMAGE_SIZE, SEEDS, max_steps=150)
+    summary = probe.summarize(episodes, [0, 7, 150])
+    assert summary["success_rate"] == 1.0
+    assert summary["closest_approach_median"] <= SUCCESS_RADIUS_M
+    assert all(row["cosine"] > 0.99 for row in summary["windows"])
+    assert all(len(e.distances) < 150 for e in episodes)  # episodes end at success
+
+
+def test_a_still_policy_does_not_agree(probe):
+    episodes = probe.rollouts(lambda images, states: np.zeros((len(states), 4)), TASK, IMAGE_SIZE, SEEDS, max_steps=10)
+    summary = probe.summarize(episodes, [0, 5, 10])
+    assert summary["success_rate"] == 0.0
+    for row in summary["windows"]:
+        assert row["cosine"] == 0.0 and row["policy_norm"] == 0.0
+        assert row["expert_norm"] > 0.5  # the expert would move toward the goal
+    for episode in episodes:
+        assert len(episode.distances) == 10
+        assert np.ptp(episode.distances) < 5e-3  # the hand stayed about where it was (it settles by 1 mm)
+
+
+def test_summary_windows_average_the_steps_they_hold(probe):
+    expert = np.tile([1.0, 0.0, 0.0], (10, 1))
+    policy = expert.copy()
+    policy[:4] *= -1  # opposite for 4 steps, then the same
+    long = probe.Episode(0, False, distances=np.linspace(1, 0.1, 10), policy_motion=policy, expert_motion=expert)
+    short = probe.Episode(1, True, distances=np.full(3, 0.02), policy_motion=-expert[:3], expert_motion=expert[:3])
+    summary = probe.summarize([long, short], [0, 4, 10, 20])
+    first, second = summary["windows"]  # the last window holds no step and is left out
+    assert first["steps"] == [0, 4] and first["episodes_running"] == 2 and first["cosine"] == pytest.approx(-1.0)
+    assert second["episodes_running"] == 1 and second["cosine"] == pytest.approx(1.0)
+    assert summary["success_rate"] == 0.5
+    assert summary["closest_approach_median"] == pytest.approx((0.1 + 0.02) / 2)
+
+
+def test_a_saved_checkpoint_is_probed_and_reported(probe, text_encoder, tmp_path):
+    policy, preprocessor, postprocessor = untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4)
+    policy.save_pretrained(tmp_path)
+    for processor in (preprocessor, postprocessor):
+        processor.save_pretrained(tmp_path)
+    act, reset = probe.policy_actor(tmp_path, TASK, IMAGE_SIZE)
+    reset()
+    episodes = probe.rollouts(act, TASK, IMAGE_SIZE, SEEDS, max_steps=4)
+    assert [e.policy_motion.shape for e in episodes] == [(4, 3), (4, 3)]
+    assert np.abs(np.concatenate([e.policy_motion for e in episodes])).max() <= 1.0
+    report = probe.format_report(probe.summarize(episodes, [0, 2, 4]), TASK, "seeds 3+")
+    assert report.startswith("reach-v3, 2 episodes from seeds 3+: success 0%")
+    assert report.count("\n| 0-2 |") == 1 and report.count("\n| 2-4 |") == 1
+
+
+def test_training_seeds_come_from_the_conversion_report(probe, tmp_path):
+    episodes = [{"task": TASK, "seed": 11}, {"task": "drawer-open-v3", "seed": 12}, {"task": TASK, "seed": 13}]
+    (tmp_path / "conversion_report.json").write_text(json.dumps({"episodes": episodes}))
+    assert probe.training_seeds(tmp_path, TASK, episodes=5) == [11, 13]
+    assert probe.training_seeds(tmp_path, TASK, episodes=1) == [11]
+    with pytest.raises(ValueError, match="holds no episode of push-v3"):
+        probe.training_seeds(tmp_path, "push-v3", episodes=1)
+    with pytest.raises(FileNotFoundError, match="skilldiffuser-convert mt10"):
+        probe.training_seeds(tmp_path / "missing", TASK, episodes=1)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({}, "Give the policy to probe"),
+        ({"checkpoint": Path("x"), "task": "fly-v3"}, "No scripted expert"),
+        ({"checkpoint": Path("x"), "episodes": 0}, "must be positive"),
+        ({"checkpoint": Path("x"), "windows": [0, 50, 7]}, "increasing"),
+    ],
+)
+def test_bad_settings_are_refused(probe, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        probe.ProbeConfig(**overrides)
