@@ -73,6 +73,9 @@ class LearningBenchmarkConfig:
     episodes_per_task: int = 30
     held_out_episodes_per_task: int = 5
     collect_seed: int = 123
+    # `skilldiffuser-convert mt10 --action_noise` of the training set (DART: noise on the executed
+    # actions, the expert's own recorded); the held-out set stays noiseless, so plan qualities compare.
+    action_noise: float = 0.0
     # lerobot-eval episodes per task.
     eval_episodes: int = 20
     # Training steps of every policy (checkpointed at the last one); None: the configs' own steps
@@ -111,6 +114,8 @@ class LearningBenchmarkConfig:
             raise ValueError(f"--steps must be at least 1. Got {self.steps}")
         if self.image_size is not None and self.image_size < 1:
             raise ValueError(f"--image_size must be at least 1. Got {self.image_size}")
+        if self.action_noise < 0:
+            raise ValueError(f"--action_noise must be 0 or more. Got {self.action_noise}")
         if self.jobs < 1 or self.threads < 1:
             raise ValueError(f"--jobs and --threads must be at least 1. Got {self.jobs=} and {self.threads=}")
 
@@ -172,7 +177,7 @@ class Stages:
     def dataset(self, name: str) -> tuple[str, Path]:
         return f"bench/{name}", self.root / "data" / name
 
-    def collect(self, name: str, episodes: int, seed: int) -> None:
+    def collect(self, name: str, episodes: int, seed: int, action_noise: float = 0.0) -> None:
         repo_id, root = self.dataset(name)
         self._timed(
             f"collect_{name}",
@@ -180,7 +185,8 @@ class Stages:
                 str(BIN / "skilldiffuser-convert"), "mt10", f"--repo_id={repo_id}", f"--root={root}",
                 f"--tasks={self.cfg.task_list.replace(HEADLINE_TASKS, 'all')}",
                 f"--episodes_per_task={episodes}", f"--image_size={self.image_size}",
-                f"--workers={self.cfg.workers}", f"--seed={seed}", "--overwrite=true",
+                f"--workers={self.cfg.workers}", f"--seed={seed}", f"--action_noise={action_noise}",
+                "--overwrite=true",
             ],
             root / "meta" / "info.json",
         )
@@ -326,7 +332,9 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
     lines.append(
         f"Success in % ({cfg.eval_episodes} episodes per task and seed, seeds {cfg.seeds}: {episodes} episodes per "
         f"task and policy; mean ± standard deviation over seeds). Training data: {cfg.episodes_per_task} "
-        f"scripted-expert episodes per task at {stages.image_size} px; {steps}. "
+        f"scripted-expert episodes per task at {stages.image_size} px"
+        + (f" (executed with action noise {cfg.action_noise})" if cfg.action_noise else "")
+        + f"; {steps}. "
         f"Device: {cfg.device}, {cfg.threads} threads."
     )
     return "\n".join(lines)
@@ -351,7 +359,7 @@ def report_per_task(measured: dict) -> str:
 def main(cfg: LearningBenchmarkConfig) -> None:
     start = time.perf_counter()
     stages = Stages(cfg)
-    stages.collect("train", cfg.episodes_per_task, cfg.collect_seed)
+    stages.collect("train", cfg.episodes_per_task, cfg.collect_seed, cfg.action_noise)
     stages.collect("held_out", cfg.held_out_episodes_per_task, cfg.collect_seed + HELD_OUT_SEED_OFFSET)
     runs = [(policy, seed) for seed in cfg.seeds for policy in cfg.policies]
 

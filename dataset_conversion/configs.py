@@ -137,6 +137,9 @@ class Mt10ConvertConfig:
     attempts_per_episode: int = 5
     # Keep every first rollout, successful or not, instead of retrying failures.
     keep_failed: bool = False
+    # Std of Gaussian noise added to every action the env executes (0: none); the dataset records the
+    # expert's own action, so the demos also show how to come back to the expert's path (DART).
+    action_noise: float = 0.0
     # Render without shadows and multisampling: several times faster on a CPU renderer.
     fast_rendering: bool = True
     # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.
@@ -166,6 +169,8 @@ class Mt10ConvertConfig:
         _check_png_compress_level(self.png_compress_level)
         if self.seed < 0:
             raise ValueError(f"--seed={self.seed}: expected 0 or more")
+        if self.action_noise < 0:
+            raise ValueError(f"--action_noise={self.action_noise}: expected 0 or more")
         if self.image_writer_threads < 0:
             raise ValueError(f"--image_writer_threads={self.image_writer_threads}: expected 0 or more")
 

@@ -102,6 +102,7 @@ def slot_specs(cfg: Mt10ConvertConfig, tasks: list[str]) -> list[SlotSpec]:
             max_steps=cfg.max_episode_steps,
             max_attempts=cfg.attempts_per_episode,
             keep_failed=cfg.keep_failed,
+            action_noise=cfg.action_noise,
         )
         for task in tasks
         for slot in range(cfg.episodes_per_task)
@@ -264,6 +265,15 @@ def _report(cfg: Mt10ConvertConfig, tasks: list[str], shard: tuple[int, int], co
     }
 
 
+def _noise_note(cfg: Mt10ConvertConfig) -> str:
+    if cfg.action_noise == 0:
+        return ""
+    return (
+        f" The env executed each action with Gaussian noise of std {cfg.action_noise} added (`--action_noise`, "
+        "clipped to [-1, 1]); the dataset records the expert's own action at every state, off its path too (DART)."
+    )
+
+
 def card_description(cfg: Mt10ConvertConfig, tallies: dict[str, TaskTally]) -> str:
     """The dataset card's description: source, rendering, filtering, expert success rates."""
     if cfg.keep_failed:
@@ -288,7 +298,7 @@ def card_description(cfg: Mt10ConvertConfig, tallies: dict[str, TaskTally]) -> s
             "opening). `lerobot-eval --env.type=metaworld` observes the same way but at 480x480 with shadows "
             "and multisampling: a policy resizes its inputs, and only `--fast_rendering=false` data share "
             "that lighting.",
-            "- **Actions**: the expert's 4-d action clipped to [-1, 1], as the env clips it.",
+            "- **Actions**: the expert's 4-d action clipped to [-1, 1], as the env clips it." + _noise_note(cfg),
             f"- **Episodes**: {cfg.episodes_per_task} per task, at most {cfg.max_episode_steps} steps each, "
             f"ending with the action that solved the task; {kept}. `{REPORT_FILE}` gives each episode's "
             "task, slot and env seed.",

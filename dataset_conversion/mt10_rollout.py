@@ -28,6 +28,7 @@ class SlotSpec:
     max_steps: int
     max_attempts: int
     keep_failed: bool
+    action_noise: float  # std of the Gaussian noise added to each executed action; 0 for none
 
 
 @dataclass
@@ -51,8 +52,15 @@ def rollout_seed(seed: int, task_index: int, slot: int, attempt: int) -> int:
     return int(np.random.SeedSequence([seed, task_index, slot, attempt]).generate_state(1)[0])
 
 
-def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int) -> Episode:
-    """One rollout from reset(seed), until the task succeeds or `max_steps` (<= 500) actions were taken."""
+def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int, action_noise: float = 0.0) -> Episode:
+    """One rollout from reset(seed), until the task succeeds or `max_steps` (<= 500) actions were taken.
+
+    With `action_noise`, the env executes each expert action plus Gaussian noise of that std (drawn
+    from `seed`, clipped to the action space), while the episode records the expert's own action: the
+    demos then also show how the expert comes back from states off its own path (DART, Laskey et al.,
+    2017), which a policy's closed loop reaches and noiseless demos never show.
+    """
+    noise = np.random.default_rng(seed)
     raw_observation = reset_env(env, seed)
     images, states, actions = [], [], []
     success = False
@@ -63,7 +71,12 @@ def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int) -> 
         images.append(observation.image)
         states.append(observation.agent_pos)
         actions.append(action)
-        raw_observation, _, _, _, info = env.step(action)
+        if action_noise > 0:
+            executed = action + noise.normal(0.0, action_noise, action.shape)
+            executed = np.clip(executed, ACTION_LOW, ACTION_HIGH).astype(np.float32)
+        else:
+            executed = action
+        raw_observation, _, _, _, info = env.step(executed)
         success = bool(info["success"])
         if success:
             break
@@ -78,7 +91,7 @@ def collect_slot(spec: SlotSpec, env: SawyerXYZEnv) -> SlotResult:
         warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
         for attempt in range(spec.max_attempts):
             seed = rollout_seed(spec.seed, spec.task_index, spec.slot, attempt)
-            episode = run_expert(env, expert, seed, spec.max_steps)
+            episode = run_expert(env, expert, seed, spec.max_steps, spec.action_noise)
             if episode.success or spec.keep_failed:
                 return SlotResult(spec, attempts=attempt + 1, successes=int(episode.success), episode=episode)
     return SlotResult(spec, attempts=spec.max_attempts, successes=0, episode=None)

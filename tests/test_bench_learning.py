@@ -36,6 +36,7 @@ def test_sizes_train_their_steps(bench):
         ({"steps": 0}, "--steps"),
         ({"jobs": 0}, "--jobs"),
         ({"image_size": 0}, "--image_size"),
+        ({"action_noise": -0.1}, "--action_noise"),
     ],
 )
 def test_bad_settings_are_refused(bench, overrides, message):
@@ -83,3 +84,14 @@ def test_image_size_sets_the_data_the_policy_and_the_env(bench, tmp_path, monkey
     assert "--env.image_size=48" in evaluate
     default = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path / "default"))
     assert default.image_size == bench.policy_image_size(bench.POLICY_CONFIGS["skilldiffuser"])
+
+
+def test_action_noise_reaches_the_training_collection_only(bench, tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, action_noise=0.3))
+    stages.collect("train", episodes=2, seed=0, action_noise=stages.cfg.action_noise)
+    stages.collect("held_out", episodes=2, seed=1)
+    train, held_out = commands
+    assert "--action_noise=0.3" in train
+    assert "--action_noise=0.0" in held_out

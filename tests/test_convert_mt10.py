@@ -127,6 +127,25 @@ def test_mt10_episodes_do_not_depend_on_the_worker_count(mt10_root):
     assert np.array_equal(rerun.actions, written["actions"])
 
 
+@pytest.mark.filterwarnings("ignore:Constant\\(s\\) may be too high")
+def test_action_noise_moves_the_env_off_the_expert_path_and_records_the_experts_actions():
+    """DART: the executed actions are noisy, the recorded ones are the expert's at the states reached."""
+    task, seed, gain = "reach-v3", 5, 5.0  # metaworld's reach expert: clip(5 * (goal - hand), -1, 1)
+    env = make_env(task, IMAGE_SIZE)
+    clean = run_expert(env, TASK_POLICY_MAPPING[task](), seed, MAX_STEPS)
+    noisy = run_expert(env, TASK_POLICY_MAPPING[task](), seed, MAX_STEPS, action_noise=0.5)
+    again = run_expert(env, TASK_POLICY_MAPPING[task](), seed, MAX_STEPS, action_noise=0.5)
+    goal = env._target_pos.copy()  # the same seed: the same goal in all three
+    env.close()
+
+    assert clean.success and noisy.success
+    steps = min(len(clean.states), len(noisy.states))
+    assert np.abs(noisy.states[1:steps, :3] - clean.states[1:steps, :3]).max() > 0.01  # off the clean path
+    expert_at_noisy_states = np.clip(gain * (goal - noisy.states[:, :3]), -1.0, 1.0)
+    np.testing.assert_allclose(noisy.actions[:, :3], expert_at_noisy_states, atol=1e-5)
+    assert np.array_equal(noisy.states, again.states)  # the noise is drawn from the episode's seed
+
+
 def test_mt10_shards_aggregate_into_the_single_run_dataset(mt10_root, tmp_path):
     shards = [tmp_path / f"shard-{index}" for index in range(2)]
     for index, shard in enumerate(shards):
@@ -216,6 +235,9 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
     assert "successful rollouts only" in card and "up to 5 rollouts per episode" in card
     assert "| push-v3 | push the puck to the goal point | 75.0% (9/12) | 9 |" in card
     assert "`--instructions=paper` (SkillDiffuser's Table 8)" in card
+    assert "noise" not in card
+    noisy = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", action_noise=0.3)
+    assert "Gaussian noise of std 0.3 added (`--action_noise`" in card_description(noisy, tallies)
 
 
 @pytest.mark.parametrize(
@@ -227,6 +249,7 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
         ("--episodes_per_task=0", "--episodes_per_task=0: expected a positive integer"),
         ("--episodes_per_task=-3", "--episodes_per_task=-3: expected a positive integer"),
         ("--workers=0", "--workers=0: expected a positive integer"),
+        ("--action_noise=-0.1", "--action_noise=-0.1: expected 0 or more"),
     ],
 )
 def test_mt10_bad_options_fail_with_one_line(tmp_path, capsys, option, fragment):
