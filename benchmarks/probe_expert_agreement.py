@@ -96,6 +96,9 @@ def training_seeds(dataset_root: Path, task: str, episodes: int) -> list[int]:
 def rollouts(act: Actor, task: str, image_size: int, seeds: list[int], max_steps: int) -> list[Episode]:
     """One episode per seed, all stepped together (the actor sees the whole batch at every step).
 
+    Not lerobot-eval's `rollout`: the expert reads metaworld's raw 39-d observation (the goal and the
+    objects), which lerobot's env does not return, so the envs are stepped here directly.
+
     An episode ends at success or after `max_steps` actions; an ended env is not stepped again, and
     the actor keeps seeing its last frame, so that a batched policy's per-env history stays aligned.
     """

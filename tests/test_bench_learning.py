@@ -3,22 +3,18 @@
 The benchmark itself trains for an hour; these tests only build its commands (nothing is run).
 """
 
-import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
 
 import draccus
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_learning.py"
+from tiny_setup import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_learning", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_learning")
 
 
 def test_sizes_train_their_steps(bench):

@@ -1,6 +1,5 @@
 """benchmarks/probe_expert_agreement.py: on-policy agreement with metaworld's scripted expert."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -8,9 +7,8 @@ import numpy as np
 import pytest
 
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env, reset_env
-from tiny_setup import untrained_env_policy
+from tiny_setup import load_benchmark, untrained_env_policy
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "probe_expert_agreement.py"
 TASK = "reach-v3"
 IMAGE_SIZE = 32
 SEEDS = [3, 4]
@@ -20,10 +18,7 @@ SUCCESS_RADIUS_M = 0.05
 
 @pytest.fixture(scope="module")
 def probe():
-    spec = importlib.util.spec_from_file_location("probe_expert_agreement", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("probe_expert_agreement")
 
 
 def reach_goals(seeds: list[int]) -> np.ndarray:

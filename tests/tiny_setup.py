@@ -1,10 +1,12 @@
 """Tiny, fully local building blocks for the policy tests: text encoder, config, dataset."""
 
+import importlib.util
 import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import torch
@@ -26,6 +28,7 @@ TASKS = ("open drawer", "turn faucet left")
 TRAIN_STEPS = 3
 REPO_ID = "someone/skilldiffuser-tiny"  # a Hub repo id that tests load offline from a local cache
 HUB_REVISION = "0123456789abcdef0123456789abcdef01234567"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 LEROBOT_TRAIN = shutil.which("lerobot-train", path=os.path.dirname(sys.executable))
 
 # Overrides that make every module tiny while keeping its structure.
@@ -200,3 +203,11 @@ def untrained_env_policy(text_encoder: Path, image_size: int, state_dim: int, ac
     }
     preprocessor, postprocessor = make_skilldiffuser_pre_post_processors(config, dataset_stats=stats)
     return SkillDiffuserPolicy(config).eval(), preprocessor, postprocessor
+
+
+def load_benchmark(name: str) -> ModuleType:
+    """A script of benchmarks/ (not a package) imported as a module, for its functions."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
