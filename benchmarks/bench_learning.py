@@ -76,6 +76,10 @@ class LearningBenchmarkConfig:
     # `skilldiffuser-convert mt10 --action_noise` of the training set (DART: noise on the executed
     # actions, the expert's own recorded); the held-out set stays noiseless, so plan qualities compare.
     action_noise: float = 0.0
+    # Give both policies the task's goal position: the data record it (`skilldiffuser-convert mt10
+    # --goal_state=true`), the envs observe it (`--env.goal_state=true`), SkillDiffuser embeds it
+    # (`--policy.use_env_state=true`) and lerobot's diffusion policy reads it as its environment state.
+    goal_state: bool = False
     # lerobot-eval episodes per task.
     eval_episodes: int = 20
     # Training steps of every policy (checkpointed at the last one); None: the configs' own steps
@@ -186,7 +190,7 @@ class Stages:
                 f"--tasks={self.cfg.task_list.replace(HEADLINE_TASKS, 'all')}",
                 f"--episodes_per_task={episodes}", f"--image_size={self.image_size}",
                 f"--workers={self.cfg.workers}", f"--seed={seed}", f"--action_noise={action_noise}",
-                "--overwrite=true",
+                f"--goal_state={str(self.cfg.goal_state).lower()}", "--overwrite=true",
             ],
             root / "meta" / "info.json",
         )
@@ -211,6 +215,7 @@ class Stages:
                 f"--seed={seed}", f"--policy.device={self.cfg.device}",
                 *([] if steps is None else [f"--steps={steps}", f"--save_freq={steps}"]),
                 *([f"--policy.image_size={self.image_size}"] if policy == "skilldiffuser" else []),
+                *(["--policy.use_env_state=true"] if policy == "skilldiffuser" and self.cfg.goal_state else []),
                 *shlex.split(getattr(self.cfg, f"{policy}_train_args")),
             ],
             self.checkpoint(policy, seed),
@@ -223,6 +228,7 @@ class Stages:
             [
                 str(BIN / "lerobot-eval"), f"--policy.path={self.checkpoint(policy, seed)}",
                 "--env.type=mt10", f"--env.task={self.cfg.task_list}", f"--env.image_size={self.image_size}",
+                f"--env.goal_state={str(self.cfg.goal_state).lower()}",
                 f"--eval.n_episodes={self.cfg.eval_episodes}", "--eval.batch_size=1",
                 f"--policy.device={self.cfg.device}", f"--seed={EVAL_SEED}", f"--output_dir={output_dir}",
             ],
@@ -334,6 +340,7 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
         f"task and policy; mean ± standard deviation over seeds). Training data: {cfg.episodes_per_task} "
         f"scripted-expert episodes per task at {stages.image_size} px"
         + (f" (executed with action noise {cfg.action_noise})" if cfg.action_noise else "")
+        + (", with the task's goal position observed (--goal_state)" if cfg.goal_state else "")
         + f"; {steps}. "
         f"Device: {cfg.device}, {cfg.threads} threads."
     )

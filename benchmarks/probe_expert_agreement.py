@@ -33,10 +33,11 @@ from lerobot.envs.factory import make_env_pre_post_processors
 from lerobot.envs.metaworld import TASK_POLICY_MAPPING
 from lerobot.envs.utils import preprocess_observation
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE
 from lerobot.utils.random_utils import set_seed
 
 from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
+from lerobot_skilldiffuser.envs.mt10_env import GOAL_KEY
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
 from lerobot_skilldiffuser.envs.mt10_tasks import MAX_EPISODE_STEPS, instruction
 
@@ -45,8 +46,8 @@ HAND_MOTION = slice(0, 3)  # the xyz part of a Meta-World action; the 4th is the
 DISTANCE_KEY = "obj_to_target"  # metaworld's step info: the task's distance to its goal (reach: hand to goal)
 TASK_KEY = "task"  # the instruction's key in a policy batch, as lerobot-eval passes it
 
-# An actor maps the current frames (B, S, S, 3) uint8 and agent_pos (B, 4) to actions (B, 4).
-Actor = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# An actor maps the current frames (B, S, S, 3) uint8, agent_pos (B, 4) and the task's goals (B, 3) to actions (B, 4).
+Actor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
 @dataclass
@@ -113,7 +114,7 @@ def rollouts(act: Actor, task: str, image_size: int, seeds: list[int], max_steps
         # Experts warn whenever an action exceeds [-1, 1]; only their direction and size are compared.
         warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
         for _ in range(max_steps):
-            actions = act(np.stack([f.image for f in frames]), np.stack([f.agent_pos for f in frames]))
+            actions = act(*(np.stack([getattr(f, name) for f in frames]) for name in ("image", "agent_pos", "goal")))
             for i in np.flatnonzero(alive):
                 expert_action = np.clip(expert.get_action(raw[i]), -1.0, 1.0)
                 raw[i], _, _, _, info = envs[i].step(actions[i].astype(np.float32))
@@ -178,14 +179,16 @@ def policy_actor(checkpoint: Path, task: str, image_size: int) -> tuple[Actor, C
     config.device = "cpu"
     policy = get_policy_class(config.type).from_pretrained(checkpoint, config=config).eval()
     preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(checkpoint))
+    reads_goal = OBS_ENV_STATE in config.input_features  # trained on `--goal_state=true` data
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(
-        MT10EnvConfig(task=task, image_size=image_size), config
+        MT10EnvConfig(task=task, image_size=image_size, goal_state=reads_goal), config
     )
     text = instruction(task, "paper")
 
     @torch.no_grad()
-    def act(images: np.ndarray, states: np.ndarray) -> np.ndarray:
-        observation = preprocess_observation({"pixels": images, "agent_pos": states})
+    def act(images: np.ndarray, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        raw = {"pixels": images, "agent_pos": states} | ({GOAL_KEY: goals} if reads_goal else {})
+        observation = preprocess_observation(raw)
         batch = env_preprocessor({**observation, TASK_KEY: [text] * len(images)})
         action = postprocessor(policy.select_action(preprocessor(batch)))
         return env_postprocessor({ACTION: action})[ACTION].cpu().numpy()

@@ -140,6 +140,9 @@ class Mt10ConvertConfig:
     # Std of Gaussian noise added to every action the env executes (0: none); the dataset records the
     # expert's own action, so the demos also show how to come back to the expert's path (DART).
     action_noise: float = 0.0
+    # Also record `observation.environment_state`: the task's goal position (x, y, z), which Meta-World's
+    # observation carries and the frames show only as a 2 cm marker (0-1 pixel at 32 px) or not at all.
+    goal_state: bool = False
     # Render without shadows and multisampling: several times faster on a CPU renderer.
     fast_rendering: bool = True
     # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.

@@ -4,6 +4,7 @@ Each episode is one rollout of metaworld's scripted expert, observed as lerobot'
 observes it (see lerobot_skilldiffuser/envs/mt10_rendering.py), up to and including the action that solved the task:
     observation.image   (S, S, 3) uint8, camera corner2, S = --image_size
     observation.state   (4,) float32, agent_pos: hand x, y, z, gripper opening
+    observation.environment_state   (3,) float32, the task's goal x, y, z (with --goal_state only)
     action              (4,) float32 in [-1, 1]: hand dx, dy, dz, gripper (+1 closes)
     task                the task's instruction, from --instructions
 """
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lerobot.envs.metaworld import TASK_POLICY_MAPPING
+from lerobot.utils.constants import OBS_ENV_STATE
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
 from dataset_conversion.configs import Mt10ConvertConfig
@@ -50,6 +52,7 @@ ALL_TASKS = "all"
 ROBOT_TYPE = "sawyer"
 IMAGE_NAMES = ["height", "width", "channels"]
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
+GOAL_NAMES = ["goal_x", "goal_y", "goal_z"]
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
 MT10_HUB_TAGS = ["metaworld", "mt10"]
 
@@ -79,8 +82,8 @@ def resolve_tasks(tasks: str) -> list[str]:
         raise ConversionInputError(f"--tasks={tasks}: {error}") from None
 
 
-def mt10_features(image_size: int, use_videos: bool) -> dict[str, dict]:
-    return {
+def mt10_features(image_size: int, use_videos: bool, goal_state: bool) -> dict[str, dict]:
+    features = {
         "observation.image": {
             "dtype": "video" if use_videos else "image",
             "shape": (image_size, image_size, 3),
@@ -89,6 +92,9 @@ def mt10_features(image_size: int, use_videos: bool) -> dict[str, dict]:
         "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": STATE_NAMES},
         "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": ACTION_NAMES},
     }
+    if goal_state:
+        features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (len(GOAL_NAMES),), "names": GOAL_NAMES}
+    return features
 
 
 def slot_specs(cfg: Mt10ConvertConfig, tasks: list[str]) -> list[SlotSpec]:
@@ -167,7 +173,7 @@ def write_mt10_part(part: Mt10Part, dataset_root: Path) -> dict:
         cfg.repo_id,
         dataset_root,
         FPS,
-        mt10_features(cfg.image_size, cfg.use_videos),
+        mt10_features(cfg.image_size, cfg.use_videos, cfg.goal_state),
         ROBOT_TYPE,
         cfg.image_writer_threads,
         cfg.png_compress_level,
@@ -193,6 +199,8 @@ def write_mt10_part(part: Mt10Part, dataset_root: Path) -> dict:
                 "observation.state": result.episode.states,
                 "action": result.episode.actions,
             }
+            if cfg.goal_state:
+                frames[OBS_ENV_STATE] = result.episode.goals
             writer.add_episode(frames, instruction(spec.task, cfg.instructions))
             tally.episodes += 1
             episodes.append({"task": spec.task, "slot": spec.slot, "seed": result.episode.seed})
@@ -274,6 +282,15 @@ def _noise_note(cfg: Mt10ConvertConfig) -> str:
     )
 
 
+def _goal_note(cfg: Mt10ConvertConfig) -> str:
+    if not cfg.goal_state:
+        return ""
+    return (
+        " `observation.environment_state` is the task's goal position (x, y, z; Meta-World's observation[36:39]), "
+        "which `lerobot-eval --env.type=mt10 --env.goal_state=true` observes too."
+    )
+
+
 def card_description(cfg: Mt10ConvertConfig, tallies: dict[str, TaskTally]) -> str:
     """The dataset card's description: source, rendering, filtering, expert success rates."""
     if cfg.keep_failed:
@@ -295,9 +312,9 @@ def card_description(cfg: Mt10ConvertConfig, tallies: dict[str, TaskTally]) -> s
             "collected with `skilldiffuser-convert mt10` from the SkillDiffuser LeRobot plugin.",
             "",
             f"- **Observations**: {_rendering(cfg)}; `observation.state` is agent_pos (hand xyz, gripper "
-            "opening). `lerobot-eval --env.type=metaworld` observes the same way but at 480x480 with shadows "
-            "and multisampling: a policy resizes its inputs, and only `--fast_rendering=false` data share "
-            "that lighting.",
+            f"opening).{_goal_note(cfg)} `lerobot-eval --env.type=metaworld` observes the same way but at "
+            "480x480 with shadows and multisampling: a policy resizes its inputs, and only "
+            "`--fast_rendering=false` data share that lighting.",
             "- **Actions**: the expert's 4-d action clipped to [-1, 1], as the env clips it." + _noise_note(cfg),
             f"- **Episodes**: {cfg.episodes_per_task} per task, at most {cfg.max_episode_steps} steps each, "
             f"ending with the action that solved the task; {kept}. `{REPORT_FILE}` gives each episode's "

@@ -37,6 +37,7 @@ class Episode:
     success: bool
     images: np.ndarray  # (T, H, W, 3) uint8, the frame before each action
     states: np.ndarray  # (T, 4) float32, agent_pos before each action
+    goals: np.ndarray  # (T, 3) float32, the task's goal position before each action
     actions: np.ndarray  # (T, 4) float32, in [-1, 1]
 
 
@@ -62,7 +63,7 @@ def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int, act
     """
     noise = np.random.default_rng(seed)
     raw_observation = reset_env(env, seed)
-    images, states, actions = [], [], []
+    images, states, goals, actions = [], [], [], []
     success = False
     for _ in range(max_steps):
         observation = observe(env, raw_observation)
@@ -70,6 +71,7 @@ def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int, act
         action = np.clip(expert.get_action(raw_observation), ACTION_LOW, ACTION_HIGH).astype(np.float32)
         images.append(observation.image)
         states.append(observation.agent_pos)
+        goals.append(observation.goal)
         actions.append(action)
         if action_noise > 0:
             executed = action + noise.normal(0.0, action_noise, action.shape)
@@ -80,7 +82,7 @@ def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int, act
         success = bool(info["success"])
         if success:
             break
-    return Episode(seed, success, np.stack(images), np.stack(states), np.stack(actions))
+    return Episode(seed, success, np.stack(images), np.stack(states), np.stack(goals), np.stack(actions))
 
 
 def collect_slot(spec: SlotSpec, env: SawyerXYZEnv) -> SlotResult:

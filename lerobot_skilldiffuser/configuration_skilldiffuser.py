@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig, DiffuserSchedulerConfig
-from lerobot.utils.constants import OBS_STATE
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
 NOISE_SCHEDULERS = ("DDPM", "DDIM", "DPMSolver", "UniPC")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
@@ -72,6 +72,9 @@ class SkillDiffuserConfig(PreTrainedConfig):
             A demo then shows its goal at many places, not one. 0 turns it off.
         use_state: Add a linear embedding of `observation.state` to the image embedding. The
             paper plans from images only.
+        use_env_state: Add a linear embedding of `observation.environment_state` as well (for
+            MT10, the task's goal position: `skilldiffuser-convert mt10 --goal_state=true`,
+            `--env.goal_state=true`), a fact the frames hide. Off in the paper's setups.
         hidden_dim: Width of the skill predictor and of the latent states.
         skill_predictor_layers / skill_predictor_heads / skill_predictor_mlp_dim /
         skill_predictor_dropout: The skill predictor transformer. The paper's dropout of 0.1
@@ -146,6 +149,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,
             "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
             "ACTION": NormalizationMode.MIN_MAX,
         }
     )
@@ -165,6 +169,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     image_encoder_keypoints: int | None = None
     image_random_shift: int = 0
     use_state: bool = False
+    use_env_state: bool = False
 
     # Skill predictor.
     hidden_dim: int = 128
@@ -309,8 +314,12 @@ class SkillDiffuserConfig(PreTrainedConfig):
 
     @property
     def observation_keys(self) -> list[str]:
-        """The observation features the policy reads: every camera, and the state when `use_state`."""
-        return list(self.image_features) + ([OBS_STATE] if self.use_state else [])
+        """The observation features the policy reads: every camera, and the states `use_state`/`use_env_state` add."""
+        return (
+            list(self.image_features)
+            + ([OBS_STATE] if self.use_state else [])
+            + ([OBS_ENV_STATE] if self.use_env_state else [])
+        )
 
     @property
     def drop_n_last_frames(self) -> int:
@@ -354,6 +363,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
             raise ValueError(f"SkillDiffuser needs an `action` output feature. Got {sorted(self.output_features)}")
         if self.use_state and self.robot_state_feature is None:
             raise ValueError("`use_state=true` needs an `observation.state` input feature, and there is none.")
+        if self.use_env_state and self.env_state_feature is None:
+            raise ValueError(
+                "`use_env_state=true` needs an `observation.environment_state` input feature, and there is none "
+                "(MT10: convert with `--goal_state=true`)."
+            )
         for key, feature in self.image_features.items():
             if len(feature.shape) != 3:
                 raise ValueError(f"`{key}` must be a (channels, height, width) image. Got shape {feature.shape}")

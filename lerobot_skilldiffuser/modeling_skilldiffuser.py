@@ -261,7 +261,7 @@ class SkillDiffuserModel(nn.Module):
         """
         Args:
             batch: `task` (list[str] of length B); per camera frames (B, n_obs_steps + H - 1, C, h, w)
-                (`observation.state` alike when `use_state`), the history first, then the current
+                (the states alike with `use_state`, `use_env_state`), the history first, then the current
                 frame and the H - 1 frames after it; `action` (B, H - 1, action_dim); lerobot's
                 `*_is_pad` masks when present.
         Returns:

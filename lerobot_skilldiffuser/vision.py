@@ -5,7 +5,7 @@ import torch.nn.functional as F  # noqa: N812
 import torchvision
 from einops import rearrange
 from lerobot.policies.diffusion.modeling_diffusion import SpatialSoftmax
-from lerobot.utils.constants import OBS_STATE
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 
 from .configuration_skilldiffuser import LOREL_CONV_BACKBONE, SkillDiffuserConfig
@@ -98,7 +98,7 @@ class ResNetEncoder(nn.Module):
 
 
 class ObservationEncoder(nn.Module):
-    """Sum of one image encoder per camera (and a linear state embedding when `use_state`).
+    """Sum of one image encoder per camera (and linear state embeddings with `use_state`, `use_env_state`).
 
     Frames of any size are resized to `image_size` first, so the 480x480 frames of lerobot's
     Meta-World env and the 64x64 LOReL frames go through the same network.
@@ -119,6 +119,9 @@ class ObservationEncoder(nn.Module):
         self.state_embedding = (
             nn.Linear(config.robot_state_feature.shape[0], config.hidden_dim) if config.use_state else None
         )
+        self.env_state_embedding = (
+            nn.Linear(config.env_state_feature.shape[0], config.hidden_dim) if config.use_env_state else None
+        )
 
     def _shift_per_sample(self, images: Tensor, batch_size: int) -> Tensor:
         """Frames ((B T), C, S, S) shifted by one random offset per sample, the same at every time step.
@@ -137,7 +140,7 @@ class ObservationEncoder(nn.Module):
         return rearrange(shifted, "b h w (t c) -> (b t) c h w", c=images.shape[1])
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """Frames (B, T, C, H, W) per camera (and state (B, T, D)) -> embeddings (B, T, hidden_dim)."""
+        """Frames (B, T, C, H, W) per camera (and states (B, T, D)) -> embeddings (B, T, hidden_dim)."""
         size = self.config.image_size
         embedding = None
         for key in self.image_keys:
@@ -152,6 +155,8 @@ class ObservationEncoder(nn.Module):
             embedding = features if embedding is None else embedding + features
         if self.state_embedding is not None:
             embedding = embedding + self.state_embedding(batch[OBS_STATE])
+        if self.env_state_embedding is not None:
+            embedding = embedding + self.env_state_embedding(batch[OBS_ENV_STATE])
         return embedding
 
 

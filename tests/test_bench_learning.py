@@ -91,3 +91,19 @@ def test_action_noise_reaches_the_training_collection_only(bench, tmp_path, monk
     train, held_out = commands
     assert "--action_noise=0.3" in train
     assert "--action_noise=0.0" in held_out
+
+
+def test_goal_state_reaches_the_data_the_policy_and_the_env(bench, tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_state=True))
+    stages.collect("train", episodes=2, seed=0)
+    stages.collect("held_out", episodes=2, seed=1)
+    stages.train("skilldiffuser", seed=0)
+    stages.train("diffusion", seed=0)
+    stages.evaluate("diffusion", seed=0)
+    train, held_out, train_skilldiffuser, train_diffusion, evaluate = commands
+    assert "--goal_state=true" in train and "--goal_state=true" in held_out
+    assert "--policy.use_env_state=true" in train_skilldiffuser
+    assert not any("use_env_state" in flag for flag in train_diffusion)  # it reads every dataset feature
+    assert "--env.goal_state=true" in evaluate

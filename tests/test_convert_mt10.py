@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs.metaworld import TASK_DESCRIPTIONS, TASK_POLICY_MAPPING, MetaworldEnv
+from lerobot.utils.constants import OBS_ENV_STATE
 from metaworld.env_dict import MT10_V3
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
@@ -146,6 +147,21 @@ def test_action_noise_moves_the_env_off_the_expert_path_and_records_the_experts_
     assert np.array_equal(noisy.states, again.states)  # the noise is drawn from the episode's seed
 
 
+def test_goal_state_records_each_episodes_goal_at_every_frame(mt10_root, tmp_path):
+    root = tmp_path / "goal"
+    assert main([*mt10_args(root, "--goal_state=true"), "--tasks=reach-v3", "--episodes_per_task=1"]) == 0
+    dataset = LeRobotDataset(REPO_ID, root=root)
+    assert dataset.features[OBS_ENV_STATE]["names"] == ["goal_x", "goal_y", "goal_z"]
+    seed = json.loads((root / REPORT_FILE).read_text())["episodes"][0]["seed"]
+    env = make_env("reach-v3", IMAGE_SIZE)
+    reset_env(env, seed)
+    goal = env._target_pos.astype(np.float32)  # reach's goal, where success is measured
+    env.close()
+    goals = np.stack([dataset[index][OBS_ENV_STATE].numpy() for index in range(len(dataset))])
+    assert np.array_equal(goals, np.broadcast_to(goal, goals.shape))
+    assert OBS_ENV_STATE not in LeRobotDataset(REPO_ID, root=mt10_root).features  # off by default
+
+
 def test_mt10_shards_aggregate_into_the_single_run_dataset(mt10_root, tmp_path):
     shards = [tmp_path / f"shard-{index}" for index in range(2)]
     for index, shard in enumerate(shards):
@@ -238,6 +254,9 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
     assert "noise" not in card
     noisy = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", action_noise=0.3)
     assert "Gaussian noise of std 0.3 added (`--action_noise`" in card_description(noisy, tallies)
+    assert "environment_state" not in card
+    with_goal = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", goal_state=True)
+    assert "`observation.environment_state` is the task's goal position" in card_description(with_goal, tallies)
 
 
 @pytest.mark.parametrize(

@@ -11,7 +11,7 @@ from lerobot.scripts.lerobot_eval import rollout
 from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env as make_metaworld_env
 from lerobot_skilldiffuser.envs.mt10_rendering import observe, reset_env
-from lerobot_skilldiffuser.envs.mt10_tasks import MT10_TASKS, PAPER_INSTRUCTIONS
+from lerobot_skilldiffuser.envs.mt10_tasks import GOAL_DIM, MT10_TASKS, PAPER_INSTRUCTIONS
 from tiny_setup import untrained_env_policy
 
 ROLLOUT_STEPS = 3
@@ -67,6 +67,26 @@ def test_mt10_env_frames_match_the_converter():
     assert observation["pixels"].shape == (1, image_size, image_size, 3)
     np.testing.assert_array_equal(observation["pixels"][0], reference.image)
     np.testing.assert_allclose(observation["agent_pos"][0], reference.agent_pos, rtol=1e-6)
+
+
+def test_mt10_env_observes_the_goal_when_asked(text_encoder):
+    seed = 3
+    env_cfg = MT10EnvConfig(task=TASK, image_size=32, goal_state=True)
+    env = env_cfg.create_envs(n_envs=1)[TASK][0]
+    observation, _ = env.reset(seed=seed)
+    env.close()
+    reference_env = make_metaworld_env(TASK, 32)
+    reference = observe(reference_env, reset_env(reference_env, seed))
+    reference_env.close()
+    np.testing.assert_allclose(observation["environment_state"][0], reference.goal, rtol=1e-6)
+    assert env_cfg.features["environment_state"].shape == (GOAL_DIM,)
+    assert "environment_state" not in MT10EnvConfig(task=TASK).features
+    # A policy that reads the goal rolls out through lerobot's loop (it refuses batches without the goal).
+    policy, preprocessor, postprocessor = untrained_env_policy(
+        text_encoder, image_size=32, state_dim=4, action_dim=4, goal_dim=GOAL_DIM
+    )
+    episode = short_rollout(env_cfg, policy, preprocessor, postprocessor)
+    assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)
 
 
 def test_mt10_env_config_groups_and_options():

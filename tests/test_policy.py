@@ -6,8 +6,10 @@ import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812
 from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_skilldiffuser.configuration_skilldiffuser import SkillDiffuserConfig
+from lerobot_skilldiffuser.envs.mt10_tasks import GOAL_DIM
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
 from lerobot_skilldiffuser.text_encoder import FrozenTextEncoder
@@ -487,6 +489,45 @@ def test_state_is_used_only_when_asked(text_encoder):
     del batch["observation.state"]
     with pytest.raises(ValueError, match="observation.state"):
         policy.select_action(batch)
+
+
+def goal_config(text_encoder, **overrides) -> SkillDiffuserConfig:
+    """The tiny config with an `observation.environment_state` input (MT10's goal position)."""
+    config = tiny_config(text_encoder, **overrides)
+    config.input_features[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (GOAL_DIM,))
+    return config
+
+
+@pytest.mark.parametrize("use_env_state", [True, False])
+def test_environment_state_changes_the_plan_only_when_asked(text_encoder, use_env_state):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(goal_config(text_encoder, use_env_state=use_env_state)).eval()
+    batch = rollout_batch()
+    noise = torch.randn(BATCH, policy.config.horizon, policy.config.hidden_dim)
+    near = policy.predict_action_chunk({**batch, OBS_ENV_STATE: torch.zeros(BATCH, GOAL_DIM)}, noise)
+    far = policy.predict_action_chunk({**batch, OBS_ENV_STATE: torch.ones(BATCH, GOAL_DIM)}, noise)
+    assert torch.allclose(near, far) != use_env_state
+    if use_env_state:
+        with pytest.raises(ValueError, match="observation.environment_state"):
+            policy.select_action(batch)
+
+
+def test_environment_state_embedding_is_trained(text_encoder):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(goal_config(text_encoder, use_env_state=True, condition_dropout=0.0))
+    policy.train()
+    batch = training_batch(policy.config)
+    batch[OBS_ENV_STATE] = torch.randn(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)
+    policy.forward(batch)  # initialises the codebook by k-means
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    gradient = policy.model.observation_encoder.env_state_embedding.weight.grad
+    assert gradient is not None and gradient.abs().max() > 0
+
+
+def test_environment_state_without_the_feature_is_a_clear_config_error(text_encoder):
+    with pytest.raises(ValueError, match="--goal_state=true"):
+        tiny_config(text_encoder, use_env_state=True).validate_features()
 
 
 def test_missing_images_are_a_clear_config_error(text_encoder):

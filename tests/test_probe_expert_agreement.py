@@ -36,7 +36,7 @@ def test_the_expert_itself_agrees_and_succeeds(probe):
     """An actor that moves as reach's expert does (it is told the goals): cosine 1, every episode solved."""
     goals = reach_goals(SEEDS)
 
-    def expert_like(images, states):
+    def expert_like(images, states, _goals):
         motion = np.clip(REACH_GAIN * (goals - states[:, :3]), -1.0, 1.0)
         return np.concatenate([motion, np.zeros((len(states), 1))], axis=1)
 
@@ -49,7 +49,7 @@ def test_the_expert_itself_agrees_and_succeeds(probe):
 
 
 def test_a_still_policy_does_not_agree(probe):
-    episodes = probe.rollouts(lambda images, states: np.zeros((len(states), 4)), TASK, IMAGE_SIZE, SEEDS, max_steps=10)
+    episodes = probe.rollouts(lambda images, states, goals: np.zeros((len(states), 4)), TASK, IMAGE_SIZE, SEEDS, max_steps=10)
     summary = probe.summarize(episodes, [0, 5, 10])
     assert summary["success_rate"] == 0.0
     for row in summary["windows"]:

@@ -11,6 +11,7 @@ from types import ModuleType
 import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.utils.constants import OBS_ENV_STATE
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from transformers import AutoTokenizer, BertConfig, BertModel
 
@@ -181,26 +182,31 @@ def populate_hub_cache(hf_home: Path, repo_id: str, checkpoint: Path) -> None:
     (repo_dir / "refs" / "main").write_text(HUB_REVISION)
 
 
-def untrained_env_policy(text_encoder: Path, image_size: int, state_dim: int, action_dim: int) -> tuple:
+def untrained_env_policy(
+    text_encoder: Path, image_size: int, state_dim: int, action_dim: int, goal_dim: int | None = None
+) -> tuple:
     """A tiny untrained SkillDiffuser for an env's features, with processors on [-1, 1] stats.
 
+    With `goal_dim`, it also reads `observation.environment_state` (`use_env_state`).
     Returns (policy in eval mode, preprocessor, postprocessor).
     """
     torch.manual_seed(0)
+    dims = {"observation.state": state_dim, "action": action_dim}
+    input_features = {
+        IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (state_dim,)),
+    }
+    if goal_dim is not None:
+        input_features[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (goal_dim,))
+        dims[OBS_ENV_STATE] = goal_dim
     config = SkillDiffuserConfig(
         device="cpu",
         text_encoder_name=str(text_encoder),
-        input_features={
-            IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)),
-            "observation.state": PolicyFeature(FeatureType.STATE, (state_dim,)),
-        },
+        input_features=input_features,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
-        **TINY_POLICY_OVERRIDES,
+        **{**TINY_POLICY_OVERRIDES, "use_env_state": goal_dim is not None},
     )
-    stats = {
-        "observation.state": {"min": torch.full((state_dim,), -1.0), "max": torch.full((state_dim,), 1.0)},
-        "action": {"min": torch.full((action_dim,), -1.0), "max": torch.full((action_dim,), 1.0)},
-    }
+    stats = {key: {"min": torch.full((dim,), -1.0), "max": torch.full((dim,), 1.0)} for key, dim in dims.items()}
     preprocessor, postprocessor = make_skilldiffuser_pre_post_processors(config, dataset_stats=stats)
     return SkillDiffuserPolicy(config).eval(), preprocessor, postprocessor
 

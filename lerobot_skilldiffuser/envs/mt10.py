@@ -10,7 +10,9 @@ Compared with lerobot's own `--env.type=metaworld`:
 - frames are `--env.image_size` pixels square (default 128, what `skilldiffuser-convert mt10`
   records) and rendered without shadows or multisampling (`--env.fast_rendering=true`), several
   times faster on a CPU;
-- episodes last at most `--env.episode_length` steps.
+- episodes last at most `--env.episode_length` steps;
+- with `--env.goal_state=true`, observations also carry `environment_state`: the task's goal
+  position (Meta-World's observation[36:39]; `skilldiffuser-convert mt10 --goal_state=true` records it).
 Frames, camera, flip and `agent_pos` are those of the converter: both build their envs in
 `lerobot_skilldiffuser.envs.mt10_rendering`. This module stays light (no metaworld import), because
 lerobot imports the plugin at the start of every run.
@@ -21,12 +23,13 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
-from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE
 
 from .mt10_tasks import (
     ACTION_DIM,
     AGENT_POS_DIM,
     FPS,
+    GOAL_DIM,
     MAX_EPISODE_STEPS,
     Instructions,
     parse_tasks,
@@ -49,11 +52,18 @@ class MT10EnvConfig(EnvConfig):
     instructions: Instructions = "paper"
     # Render without the shadow map and multisampling (several times faster on a CPU).
     fast_rendering: bool = True
+    # Also observe `environment_state`: the task's goal position (x, y, z), as the converter's --goal_state.
+    goal_state: bool = False
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
     )
     features_map: dict[str, str] = field(
-        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
+        default_factory=lambda: {
+            ACTION: ACTION,
+            "agent_pos": OBS_STATE,
+            "pixels": OBS_IMAGE,
+            "environment_state": OBS_ENV_STATE,
+        }
     )
 
     def __post_init__(self):
@@ -64,6 +74,8 @@ class MT10EnvConfig(EnvConfig):
         self.tasks()  # validates the task list
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,))
         self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
+        if self.goal_state:
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(GOAL_DIM,))
 
     def tasks(self) -> list[str]:
         return parse_tasks(self.task, MT10_GROUP)
@@ -75,6 +87,7 @@ class MT10EnvConfig(EnvConfig):
             "episode_length": self.episode_length,
             "instructions": self.instructions,
             "fast_rendering": self.fast_rendering,
+            "goal_state": self.goal_state,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:

@@ -1,9 +1,13 @@
 """The gym env behind `--env.type=mt10`: lerobot's Meta-World env, built by our renderer."""
 
+import numpy as np
+from gymnasium import spaces
 from lerobot.envs.metaworld import MetaworldEnv
 
 from .mt10_rendering import make_env
-from .mt10_tasks import Instructions, instruction
+from .mt10_tasks import GOAL_DIM, GOAL_SLICE, Instructions, instruction
+
+GOAL_KEY = "environment_state"  # lerobot's preprocess_observation maps it to observation.environment_state
 
 
 class MT10Env(MetaworldEnv):
@@ -11,11 +15,17 @@ class MT10Env(MetaworldEnv):
 
     Everything else (reset seeding, the corner2 flip, `agent_pos`, success and termination) is
     lerobot's; only the underlying metaworld env is built by `lerobot_skilldiffuser.envs.mt10_rendering`,
-    as the MT10 converter builds it.
+    as the MT10 converter builds it. With `goal_state`, observations also carry the task's goal position.
     """
 
     def __init__(
-        self, task: str, image_size: int, episode_length: int, instructions: Instructions, fast_rendering: bool
+        self,
+        task: str,
+        image_size: int,
+        episode_length: int,
+        instructions: Instructions,
+        fast_rendering: bool,
+        goal_state: bool = False,
     ):
         super().__init__(
             task=task, obs_type="pixels_agent_pos", observation_width=image_size, observation_height=image_size
@@ -24,7 +34,17 @@ class MT10Env(MetaworldEnv):
         self.fast_rendering = fast_rendering
         self.task_description = instruction(self.task, instructions)
         self._max_episode_steps = episode_length
+        self.goal_state = goal_state
+        if goal_state:
+            goal_space = spaces.Box(low=-1000.0, high=1000.0, shape=(GOAL_DIM,), dtype=np.float64)
+            self.observation_space = spaces.Dict({**self.observation_space.spaces, GOAL_KEY: goal_space})
 
     def _ensure_env(self) -> None:
         if self._env is None:
             self._env = make_env(self.task, self.image_size, self.fast_rendering)
+
+    def _format_raw_obs(self, raw_obs: np.ndarray) -> dict:
+        observation = super()._format_raw_obs(raw_obs)
+        if self.goal_state:
+            observation[GOAL_KEY] = raw_obs[GOAL_SLICE]
+        return observation

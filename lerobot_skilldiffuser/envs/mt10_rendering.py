@@ -17,7 +17,7 @@ import numpy as np
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
 from .gl import default_to_headless_gl
-from .mt10_tasks import AGENT_POS_DIM
+from .mt10_tasks import AGENT_POS_DIM, GOAL_SLICE
 
 CAMERA_NAME = "corner2"
 CORNER2_POSITION = (0.75, 0.075, 0.7)  # where lerobot's MetaworldEnv puts corner2
@@ -28,6 +28,7 @@ LEROBOT_MT1_SEED = 42  # the seed lerobot's MetaworldEnv builds the MT1 benchmar
 class MetaworldObservation:
     image: np.ndarray  # (H, W, 3) uint8, the right way up
     agent_pos: np.ndarray  # (4,) float32: hand x, y, z, gripper opening
+    goal: np.ndarray  # (3,) float32: the task's goal position
 
 
 def make_env(task: str, image_size: int, fast_rendering: bool = True) -> SawyerXYZEnv:
@@ -60,9 +61,10 @@ def reset_env(env: SawyerXYZEnv, seed: int) -> np.ndarray:
 
 
 def observe(env: SawyerXYZEnv, raw_observation: np.ndarray) -> MetaworldObservation:
-    """The camera frame of the current state and the agent_pos of `raw_observation`."""
+    """The camera frame of the current state, and the agent_pos and goal of `raw_observation`."""
     image = np.flip(env.render(), (0, 1))  # corner2 frames come out upside down and mirrored
     return MetaworldObservation(
         image=np.ascontiguousarray(image),
         agent_pos=raw_observation[:AGENT_POS_DIM].astype(np.float32),
+        goal=raw_observation[GOAL_SLICE].astype(np.float32),
     )

@@ -42,6 +42,10 @@ FPS = 80
 MAX_EPISODE_STEPS = 500  # metaworld refuses to step further
 AGENT_POS_DIM = 4  # hand x, y, z, gripper opening
 ACTION_DIM = 4  # hand dx, dy, dz, gripper
+# The task's goal position (x, y, z) in Meta-World's 39-d observation, its last 3 values. MT10's
+# observations carry it; the frames show it only as a 2 cm marker, or not at all (drawer, button).
+GOAL_SLICE = slice(36, 39)
+GOAL_DIM = 3
 
 
 @cache
