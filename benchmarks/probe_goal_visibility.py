@@ -9,7 +9,9 @@ a linear read-out to regress the goal position from the frame, and prints, on he
 often the regressed goal lies within reach-v3's success radius of the true one, against always
 answering the mean goal. An encoder that cannot beat the mean goal here cannot steer reach from
 these frames either. With `--checkpoint`, the goal is read linearly out of a trained policy's latent
-states instead: does the policy's own latent carry the goal?
+states instead: does the policy's own latent carry the goal? With `--marker_position=true`, out of
+the exact place where the goal falls in the frame (projected through the camera, no pixels): the
+best any reading of the marker can do, since one camera does not fix the depth along its ray.
 
 The second frame, after one zero action, and not the first: metaworld's reset moves the goal
 marker without recomputing the scene's kinematics, so the frame rendered right after a reset shows
@@ -23,17 +25,18 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import draccus
+import mujoco
 import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from torch import Tensor, nn
 
 from lerobot_skilldiffuser.configuration_skilldiffuser import LOREL_CONV_BACKBONE, SkillDiffuserConfig
-from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
+from lerobot_skilldiffuser.envs.mt10_rendering import CAMERA_NAME, make_env, observe, reset_env
+from lerobot_skilldiffuser.envs.mt10_tasks import GOAL_SLICE
 from lerobot_skilldiffuser.vision import LorelConvEncoder, ResNetEncoder
 
 TASK = "reach-v3"
-GOAL = slice(36, 39)  # the goal's xyz in metaworld's 39-d observation
 SUCCESS_RADIUS_M = 0.05  # reach-v3 succeeds within 5 cm of the goal
 FIRST_SEED = 10_000  # reset seeds, away from the benchmark's collection and evaluation seeds
 
@@ -62,6 +65,9 @@ class ProbeConfig:
     # training a fresh encoder (ridge regression with this weight).
     checkpoint: Path | None = None
     ridge: float = 1e-2
+    # Read the goal out of its exact image position instead (k-nearest-neighbour regression).
+    marker_position: bool = False
+    neighbours: int = 10
 
 
 def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -72,7 +78,7 @@ def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
         reset_env(env, FIRST_SEED + episode)
         raw_observation, *_ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
         frames.append(observe(env, raw_observation).image)
-        goals.append(raw_observation[GOAL].copy())
+        goals.append(raw_observation[GOAL_SLICE].copy())
     frames = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255
     return frames, torch.from_numpy(np.stack(goals)).float()
 
@@ -127,6 +133,31 @@ def policy_latent_predictions(cfg: ProbeConfig, frames: Tensor, targets: Tensor,
     return (features[split:] @ weights).float(), f"linear read-out of {cfg.checkpoint}'s latent states"
 
 
+def goal_image_positions(goals: Tensor, image_size: int) -> Tensor:
+    """Where goals (N, 3) fall in the benchmark camera's frame: (N, 2), in frame widths from its centre.
+
+    A pinhole projection with MuJoCo's camera pose and vertical field of view (the camera looks
+    along its -z axis); the frames' flip on both axes only mirrors these coordinates.
+    """
+    env = make_env(TASK, image_size)
+    camera = env.model.camera(CAMERA_NAME).id
+    mujoco.mj_forward(env.model, env.data)
+    position = torch.from_numpy(env.data.cam_xpos[camera].copy()).float()
+    axes = torch.from_numpy(env.data.cam_xmat[camera].reshape(3, 3).copy()).float()  # columns: x, y, z
+    focal = 0.5 / np.tan(np.deg2rad(env.model.cam_fovy[camera]) / 2)
+    env.close()
+    in_camera = (goals - position) @ axes  # (N, 3)
+    return focal * in_camera[:, :2] / -in_camera[:, 2:]
+
+
+def marker_position_predictions(cfg: ProbeConfig, goals: Tensor, targets: Tensor, split: int) -> tuple[Tensor, str]:
+    """k-NN regression of the z-scored goals (N, 3) on their exact image positions (N, 2)."""
+    positions = goal_image_positions(goals, cfg.image_size)
+    nearest = torch.cdist(positions[split:], positions[:split]).topk(cfg.neighbours, largest=False).indices
+    summary = f"{cfg.neighbours}-nearest-neighbour read-out of the goal's exact image position"
+    return targets[:split][nearest].mean(1), summary  # (M, 3)
+
+
 @draccus.wrap()
 def main(cfg: ProbeConfig) -> None:
     torch.manual_seed(cfg.seed)
@@ -135,15 +166,19 @@ def main(cfg: ProbeConfig) -> None:
     render_s = time.perf_counter() - start
     split = int((1 - cfg.held_out_fraction) * len(goals))
     mean, std = goals[:split].mean(0), goals[:split].std(0)
-    probe = fresh_encoder_predictions if cfg.checkpoint is None else policy_latent_predictions
-    predictions, summary = probe(cfg, frames, (goals - mean) / std, split)
+    targets = (goals - mean) / std
+    if cfg.marker_position:
+        predictions, summary = marker_position_predictions(cfg, goals, targets, split)
+    else:
+        probe = fresh_encoder_predictions if cfg.checkpoint is None else policy_latent_predictions
+        predictions, summary = probe(cfg, frames, targets, split)
     error = (predictions * std + mean - goals[split:]).norm(dim=1)
     baseline = (mean - goals[split:]).norm(dim=1)
     print(
         f"{TASK} at {cfg.image_size}x{cfg.image_size}, {split} training / {len(goals) - split} held-out resets "
         f"(render {render_s:.0f} s, total {time.perf_counter() - start:.0f} s)\n"
         f"  {summary}\n"
-        f"  encoder:   median error {error.median():.3f} m, within {SUCCESS_RADIUS_M} m: {(error < SUCCESS_RADIUS_M).float().mean():.1%}\n"
+        f"  read-out:  median error {error.median():.3f} m, within {SUCCESS_RADIUS_M} m: {(error < SUCCESS_RADIUS_M).float().mean():.1%}\n"
         f"  mean goal: median error {baseline.median():.3f} m, within {SUCCESS_RADIUS_M} m: {(baseline < SUCCESS_RADIUS_M).float().mean():.1%}"
     )
 
