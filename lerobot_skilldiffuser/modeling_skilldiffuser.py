@@ -23,7 +23,7 @@ from diffusers.schedulers.scheduling_utils import SchedulerMixin
 from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE
 from torch import Tensor, nn
 
 from .configuration_skilldiffuser import SkillDiffuserConfig
@@ -132,7 +132,9 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
     def _check_observation_keys(self, batch: dict) -> None:
         missing = [key for key in self.config.observation_keys if key not in batch]
         if missing:
-            raise ValueError(f"SkillDiffuser needs the observation keys {missing}, absent from the batch.")
+            # The goal position is the one key that an env observes only when asked to.
+            hint = " (MT10: evaluate with `--env.goal_state=true`)" if OBS_ENV_STATE in missing else ""
+            raise ValueError(f"SkillDiffuser needs the observation keys {missing}, absent from the batch{hint}.")
 
     def _history_from_queues(self) -> dict[str, Tensor]:
         return {key: torch.stack(list(self._queues[key]), dim=1) for key in self.config.observation_keys}

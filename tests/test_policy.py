@@ -508,7 +508,7 @@ def test_environment_state_changes_the_plan_only_when_asked(text_encoder, use_en
     far = policy.predict_action_chunk({**batch, OBS_ENV_STATE: torch.ones(BATCH, GOAL_DIM)}, noise)
     assert torch.allclose(near, far) != use_env_state
     if use_env_state:
-        with pytest.raises(ValueError, match="observation.environment_state"):
+        with pytest.raises(ValueError, match=r"observation.environment_state.*--env.goal_state=true"):
             policy.select_action(batch)
 
 
