@@ -172,15 +172,17 @@ def main(cfg: ProbeConfig) -> None:
     else:
         probe = fresh_encoder_predictions if cfg.checkpoint is None else policy_latent_predictions
         predictions, summary = probe(cfg, frames, targets, split)
-    error = (predictions * std + mean - goals[split:]).norm(dim=1)
-    baseline = (mean - goals[split:]).norm(dim=1)
+    errors = {
+        "read-out": (predictions * std + mean - goals[split:]).norm(dim=1),
+        "mean goal": (mean - goals[split:]).norm(dim=1),
+    }
     print(
         f"{TASK} at {cfg.image_size}x{cfg.image_size}, {split} training / {len(goals) - split} held-out resets "
-        f"(render {render_s:.0f} s, total {time.perf_counter() - start:.0f} s)\n"
-        f"  {summary}\n"
-        f"  read-out:  median error {error.median():.3f} m, within {SUCCESS_RADIUS_M} m: {(error < SUCCESS_RADIUS_M).float().mean():.1%}\n"
-        f"  mean goal: median error {baseline.median():.3f} m, within {SUCCESS_RADIUS_M} m: {(baseline < SUCCESS_RADIUS_M).float().mean():.1%}"
+        f"(render {render_s:.0f} s, total {time.perf_counter() - start:.0f} s)\n  {summary}"
     )
+    for name, error in errors.items():
+        within = (error < SUCCESS_RADIUS_M).float().mean()
+        print(f"  {name + ':':10} median error {error.median():.3f} m, within {SUCCESS_RADIUS_M} m: {within:.1%}")
 
 
 if __name__ == "__main__":

@@ -49,7 +49,8 @@ def test_the_expert_itself_agrees_and_succeeds(probe):
 
 
 def test_a_still_policy_does_not_agree(probe):
-    episodes = probe.rollouts(lambda images, states, goals: np.zeros((len(states), 4)), TASK, IMAGE_SIZE, SEEDS, max_steps=10)
+    still = lambda images, states, goals: np.zeros((len(states), 4))  # noqa: E731
+    episodes = probe.rollouts(still, TASK, IMAGE_SIZE, SEEDS, max_steps=10)
     summary = probe.summarize(episodes, [0, 5, 10])
     assert summary["success_rate"] == 0.0
     for row in summary["windows"]:
