@@ -80,6 +80,10 @@ class LearningBenchmarkConfig:
     # --goal_state=true`), the envs observe it (`--env.goal_state=true`), SkillDiffuser embeds it
     # (`--policy.use_env_state=true`) and lerobot's diffusion policy reads it as its environment state.
     goal_state: bool = False
+    # Render the data and the envs with the scene's 4x multisampling (`skilldiffuser-convert mt10
+    # --multisampling=true`, `--env.multisampling=true`); without it the goal marker, smaller than a
+    # pixel at 32 px, is drawn whole or not at all.
+    multisampling: bool = False
     # lerobot-eval episodes per task.
     eval_episodes: int = 20
     # Training steps of every policy (checkpointed at the last one); None: the configs' own steps
@@ -190,7 +194,8 @@ class Stages:
                 f"--tasks={self.cfg.task_list.replace(HEADLINE_TASKS, 'all')}",
                 f"--episodes_per_task={episodes}", f"--image_size={self.image_size}",
                 f"--workers={self.cfg.workers}", f"--seed={seed}", f"--action_noise={action_noise}",
-                f"--goal_state={str(self.cfg.goal_state).lower()}", "--overwrite=true",
+                f"--goal_state={str(self.cfg.goal_state).lower()}",
+                f"--multisampling={str(self.cfg.multisampling).lower()}", "--overwrite=true",
             ],
             root / "meta" / "info.json",
         )
@@ -229,6 +234,7 @@ class Stages:
                 str(BIN / "lerobot-eval"), f"--policy.path={self.checkpoint(policy, seed)}",
                 "--env.type=mt10", f"--env.task={self.cfg.task_list}", f"--env.image_size={self.image_size}",
                 f"--env.goal_state={str(self.cfg.goal_state).lower()}",
+                f"--env.multisampling={str(self.cfg.multisampling).lower()}",
                 f"--eval.n_episodes={self.cfg.eval_episodes}", "--eval.batch_size=1",
                 f"--policy.device={self.cfg.device}", f"--seed={EVAL_SEED}", f"--output_dir={output_dir}",
             ],
@@ -341,6 +347,7 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
         f"scripted-expert episodes per task at {stages.image_size} px"
         + (f" (executed with action noise {cfg.action_noise})" if cfg.action_noise else "")
         + (", with the task's goal position observed (--goal_state)" if cfg.goal_state else "")
+        + (", rendered with 4x multisampling (--multisampling)" if cfg.multisampling else "")
         + f"; {steps}. "
         f"Device: {cfg.device}, {cfg.threads} threads."
     )

@@ -53,6 +53,8 @@ class ProbeConfig:
     # The policy's `image_encoder_mlp_dims` to probe instead of the config's (e.g. [256]).
     image_encoder_mlp_dims: list[int] | None = None
     image_size: int = 32
+    # Keep the scene's 4x multisampling (`--multisampling` of the converter and the env).
+    multisampling: bool = False
     episodes: int = 2000
     held_out_fraction: float = 0.15
     steps: int = 3000
@@ -72,7 +74,7 @@ class ProbeConfig:
 
 def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Frames (N, 3, S, S) in [0, 1] after one zero action and goals (N, 3) of `cfg.episodes` resets."""
-    env = make_env(TASK, cfg.image_size)
+    env = make_env(TASK, cfg.image_size, multisampling=cfg.multisampling)
     frames, goals = [], []
     for episode in range(cfg.episodes):
         reset_env(env, FIRST_SEED + episode)

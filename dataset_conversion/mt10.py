@@ -186,7 +186,7 @@ def write_mt10_part(part: Mt10Part, dataset_root: Path) -> dict:
     try:
         for spec in part.specs:
             if spec.task not in envs:
-                envs[spec.task] = make_env(spec.task, cfg.image_size, cfg.fast_rendering)
+                envs[spec.task] = make_env(spec.task, cfg.image_size, cfg.fast_rendering, cfg.multisampling)
             result = collect_slot(spec, envs[spec.task])
             tally = tallies.setdefault(spec.task, TaskTally())
             tally.attempts += result.attempts
@@ -243,11 +243,12 @@ def _log_tallies(tallies: dict[str, TaskTally]) -> None:
 
 
 def _rendering(cfg: Mt10ConvertConfig) -> str:
-    quality = (
-        "shadows and multisampling off (`model.vis.quality.shadowsize = 0`, `offsamples = 0`)"
-        if cfg.fast_rendering
-        else "the scenes' own shadows (4096 shadow map) and 4x multisampling"
-    )
+    if not cfg.fast_rendering:
+        quality = "the scenes' own shadows (4096 shadow map) and 4x multisampling"
+    elif cfg.multisampling:
+        quality = "the shadows off (`model.vis.quality.shadowsize = 0`) and the scenes' 4x multisampling"
+    else:
+        quality = "shadows and multisampling off (`model.vis.quality.shadowsize = 0`, `offsamples = 0`)"
     return (
         f"camera `{CAMERA_NAME}` moved to {CORNER2_POSITION} and flipped on both axes as in lerobot's "
         f"MetaworldEnv, rendered at {cfg.image_size}x{cfg.image_size} with {quality}"

@@ -107,3 +107,15 @@ def test_goal_state_reaches_the_data_the_policy_and_the_env(bench, tmp_path, mon
     assert "--policy.use_env_state=true" in train_skilldiffuser
     assert not any("use_env_state" in flag for flag in train_diffusion)  # it reads every dataset feature
     assert "--env.goal_state=true" in evaluate
+
+
+def test_multisampling_reaches_the_data_and_the_env(bench, tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    for multisampling in (False, True):
+        stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, multisampling=multisampling))
+        stages.collect("held_out", episodes=2, seed=1)
+        stages.evaluate("skilldiffuser", seed=0)
+    collect_off, evaluate_off, collect_on, evaluate_on = commands
+    assert "--multisampling=false" in collect_off and "--env.multisampling=false" in evaluate_off
+    assert "--multisampling=true" in collect_on and "--env.multisampling=true" in evaluate_on

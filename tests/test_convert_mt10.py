@@ -233,6 +233,28 @@ def test_fast_rendering_turns_off_shadows_and_multisampling():
     assert not np.array_equal(fast_image, full_image)
 
 
+def test_multisampling_keeps_the_goal_marker_in_every_fast_frame():
+    """Without multisampling the sub-pixel goal marker of reach vanishes from some frames; with it, from none."""
+    marker_pixels = {}
+    for multisampling in (False, True):
+        env = make_env("reach-v3", 32, multisampling=multisampling)
+        assert (env.model.vis.quality.shadowsize, env.model.vis.quality.offsamples) == (0, 4 if multisampling else 0)
+        goal = env.model.site("goal").id
+        counts = []
+        for seed in range(8):
+            raw_observation = reset_env(env, seed)
+            raw_observation, *_ = env.step(np.zeros(4, dtype=np.float32))  # the marker moves at the first step
+            with_marker = observe(env, raw_observation).image.astype(int)
+            env.model.site_rgba[goal, 3] = 0.0
+            without_marker = observe(env, raw_observation).image.astype(int)
+            env.model.site_rgba[goal, 3] = 1.0
+            counts.append(int((np.abs(with_marker - without_marker).max(-1) > 8).sum()))
+        env.close()
+        marker_pixels[multisampling] = counts
+    assert min(marker_pixels[True]) >= 1
+    assert min(marker_pixels[False]) == 0
+
+
 def test_instructions_cover_the_ten_mt10_tasks():
     assert MT10_TASKS == tuple(MT10_V3) and set(MT10_TASKS) == set(PAPER_INSTRUCTIONS)
     assert FPS == SawyerXYZEnv.metadata["render_fps"] and MAX_EPISODE_STEPS == SawyerXYZEnv.max_path_length
@@ -257,6 +279,10 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
     assert "environment_state" not in card
     with_goal = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", goal_state=True)
     assert "`observation.environment_state` is the task's goal position" in card_description(with_goal, tallies)
+    multisampled = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", multisampling=True)
+    assert "the shadows off (`model.vis.quality.shadowsize = 0`) and the scenes' 4x multisampling" in card_description(
+        multisampled, tallies
+    )
 
 
 @pytest.mark.parametrize(

@@ -9,7 +9,8 @@ Compared with lerobot's own `--env.type=metaworld`:
   or lerobot's (`--env.instructions=lerobot`);
 - frames are `--env.image_size` pixels square (default 128, what `skilldiffuser-convert mt10`
   records) and rendered without shadows or multisampling (`--env.fast_rendering=true`), several
-  times faster on a CPU;
+  times faster on a CPU (`--env.multisampling=true` keeps the multisampling, as the converter's
+  `--multisampling`);
 - episodes last at most `--env.episode_length` steps;
 - with `--env.goal_state=true`, observations also carry `environment_state`: the task's goal
   position (Meta-World's observation[36:39]; `skilldiffuser-convert mt10 --goal_state=true` records it).
@@ -52,6 +53,8 @@ class MT10EnvConfig(EnvConfig):
     instructions: Instructions = "paper"
     # Render without the shadow map and multisampling (several times faster on a CPU).
     fast_rendering: bool = True
+    # With fast_rendering, keep the scene's 4x multisampling (as the converter's --multisampling).
+    multisampling: bool = False
     # Also observe `environment_state`: the task's goal position (x, y, z), as the converter's --goal_state.
     goal_state: bool = False
     features: dict[str, PolicyFeature] = field(
@@ -87,6 +90,7 @@ class MT10EnvConfig(EnvConfig):
             "episode_length": self.episode_length,
             "instructions": self.instructions,
             "fast_rendering": self.fast_rendering,
+            "multisampling": self.multisampling,
             "goal_state": self.goal_state,
         }
 

@@ -31,10 +31,12 @@ class MetaworldObservation:
     goal: np.ndarray  # (3,) float32: the task's goal position
 
 
-def make_env(task: str, image_size: int, fast_rendering: bool = True) -> SawyerXYZEnv:
+def make_env(task: str, image_size: int, fast_rendering: bool = True, multisampling: bool = False) -> SawyerXYZEnv:
     """The metaworld v3 env of `task`, set up like lerobot's MetaworldEnv, rendering image_size^2 frames.
 
-    With `fast_rendering` the shadow map and multisampling are off. MUJOCO_GL follows `envs.gl`.
+    With `fast_rendering` the shadow map is off, and so is the scene's 4x multisampling unless
+    `multisampling`: it costs little, and without it a goal marker smaller than a pixel is drawn
+    whole or not at all. MUJOCO_GL follows `envs.gl`.
     """
     default_to_headless_gl()
     benchmark = metaworld.MT1(task, seed=LEROBOT_MT1_SEED)
@@ -45,7 +47,8 @@ def make_env(task: str, image_size: int, fast_rendering: bool = True) -> SawyerX
     env.model.cam_pos[env.model.camera(CAMERA_NAME).id] = CORNER2_POSITION
     if fast_rendering:  # both are read when the renderer is created, at the first render
         env.model.vis.quality.shadowsize = 0  # the scenes ask for a 4096x4096 shadow map
-        env.model.vis.quality.offsamples = 0  # and 4x multisampling
+        if not multisampling:
+            env.model.vis.quality.offsamples = 0  # and 4x multisampling
     env.reset()
     # As lerobot does: unfreeze the task's object positions and draw them from the seeded RNG.
     env._freeze_rand_vec = False
