@@ -4,8 +4,9 @@
 
 Steps each env with zero actions and prints the env steps per second (each step renders the
 observation frame) and the ratios against lerobot's env. Our env is timed at lerobot's 480x480
-and at the converter's default 128x128, with and without fast rendering (no shadow map, no
-multisampling), so that the effect of each choice shows.
+with and without fast rendering (no shadow map, no multisampling), with fast rendering at the
+converter's default 128x128 and at the CPU configs' 32x32, and at 32x32 with fast rendering that
+keeps the multisampling (`--env.multisampling=true`), so that the effect of each choice shows.
 """
 
 import argparse
@@ -46,6 +47,8 @@ def main() -> None:
         "mt10, 480x480, shadows + 4x MSAA": mt10(task=args.task, image_size=480, fast_rendering=False),
         "mt10, 480x480, fast rendering": mt10(task=args.task, image_size=480),
         "mt10, 128x128, fast rendering (default)": mt10(task=args.task, image_size=128),
+        "mt10, 32x32, fast rendering": mt10(task=args.task, image_size=32),
+        "mt10, 32x32, fast rendering + 4x MSAA": mt10(task=args.task, image_size=32, multisampling=True),
     }
     print(f"task {args.task}, {args.steps} steps per env, MUJOCO_GL={os.environ['MUJOCO_GL']}")
     baseline = None
