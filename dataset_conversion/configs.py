@@ -145,8 +145,8 @@ class Mt10ConvertConfig:
     goal_state: bool = False
     # Render without shadows and multisampling: several times faster on a CPU renderer.
     fast_rendering: bool = True
-    # With --fast_rendering, keep the scene's 4x multisampling: it costs little, and without it the
-    # goal marker, smaller than a pixel at 32 px, is drawn whole or not at all.
+    # With --fast_rendering, keep the scene's 4x multisampling: without it the goal marker, smaller
+    # than a pixel at 32 px, is drawn whole or not at all (it halves the rendering speed at 32 px).
     multisampling: bool = False
     # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.
     use_videos: bool = False

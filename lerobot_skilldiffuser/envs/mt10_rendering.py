@@ -35,8 +35,8 @@ def make_env(task: str, image_size: int, fast_rendering: bool = True, multisampl
     """The metaworld v3 env of `task`, set up like lerobot's MetaworldEnv, rendering image_size^2 frames.
 
     With `fast_rendering` the shadow map is off, and so is the scene's 4x multisampling unless
-    `multisampling`: it costs little, and without it a goal marker smaller than a pixel is drawn
-    whole or not at all. MUJOCO_GL follows `envs.gl`.
+    `multisampling`: without it a goal marker smaller than a pixel is drawn whole or not at all.
+    MUJOCO_GL follows `envs.gl`.
     """
     default_to_headless_gl()
     benchmark = metaworld.MT1(task, seed=LEROBOT_MT1_SEED)
