@@ -84,6 +84,9 @@ class LearningBenchmarkConfig:
     # --multisampling=true`, `--env.multisampling=true`); without it the goal marker, smaller than a
     # pixel at 32 px, is drawn whole or not at all.
     multisampling: bool = False
+    # Draw the data's and the envs' frames this many times larger and average them down
+    # (`skilldiffuser-convert mt10 --supersampling`, `--env.supersampling`); 1: off.
+    supersampling: int = 1
     # lerobot-eval episodes per task.
     eval_episodes: int = 20
     # Training steps of every policy (checkpointed at the last one); None: the configs' own steps
@@ -124,6 +127,8 @@ class LearningBenchmarkConfig:
             raise ValueError(f"--image_size must be at least 1. Got {self.image_size}")
         if self.action_noise < 0:
             raise ValueError(f"--action_noise must be 0 or more. Got {self.action_noise}")
+        if self.supersampling < 1:
+            raise ValueError(f"--supersampling must be at least 1. Got {self.supersampling}")
         if self.jobs < 1 or self.threads < 1:
             raise ValueError(f"--jobs and --threads must be at least 1. Got {self.jobs=} and {self.threads=}")
 
@@ -195,7 +200,8 @@ class Stages:
                 f"--episodes_per_task={episodes}", f"--image_size={self.image_size}",
                 f"--workers={self.cfg.workers}", f"--seed={seed}", f"--action_noise={action_noise}",
                 f"--goal_state={str(self.cfg.goal_state).lower()}",
-                f"--multisampling={str(self.cfg.multisampling).lower()}", "--overwrite=true",
+                f"--multisampling={str(self.cfg.multisampling).lower()}",
+                f"--supersampling={self.cfg.supersampling}", "--overwrite=true",
             ],
             root / "meta" / "info.json",
         )
@@ -235,6 +241,7 @@ class Stages:
                 "--env.type=mt10", f"--env.task={self.cfg.task_list}", f"--env.image_size={self.image_size}",
                 f"--env.goal_state={str(self.cfg.goal_state).lower()}",
                 f"--env.multisampling={str(self.cfg.multisampling).lower()}",
+                f"--env.supersampling={self.cfg.supersampling}",
                 f"--eval.n_episodes={self.cfg.eval_episodes}", "--eval.batch_size=1",
                 f"--policy.device={self.cfg.device}", f"--seed={EVAL_SEED}", f"--output_dir={output_dir}",
             ],
@@ -348,6 +355,7 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
         + (f" (executed with action noise {cfg.action_noise})" if cfg.action_noise else "")
         + (", with the task's goal position observed (--goal_state)" if cfg.goal_state else "")
         + (", rendered with 4x multisampling (--multisampling)" if cfg.multisampling else "")
+        + (f", drawn {cfg.supersampling}x larger and averaged (--supersampling)" if cfg.supersampling > 1 else "")
         + f"; {steps}. "
         f"Device: {cfg.device}, {cfg.threads} threads."
     )

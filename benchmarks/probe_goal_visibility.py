@@ -55,6 +55,8 @@ class ProbeConfig:
     image_size: int = 32
     # Keep the scene's 4x multisampling (`--multisampling` of the converter and the env).
     multisampling: bool = False
+    # Draw the frames this many times larger and average them down (`--supersampling` of the converter).
+    supersampling: int = 1
     episodes: int = 2000
     held_out_fraction: float = 0.15
     steps: int = 3000
@@ -74,7 +76,7 @@ class ProbeConfig:
 
 def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Frames (N, 3, S, S) in [0, 1] after one zero action and goals (N, 3) of `cfg.episodes` resets."""
-    env = make_env(TASK, cfg.image_size, multisampling=cfg.multisampling)
+    env = make_env(TASK, cfg.image_size, multisampling=cfg.multisampling, supersampling=cfg.supersampling)
     frames, goals = [], []
     for episode in range(cfg.episodes):
         reset_env(env, FIRST_SEED + episode)

@@ -148,6 +148,10 @@ class Mt10ConvertConfig:
     # With --fast_rendering, keep the scene's 4x multisampling: without it the goal marker, smaller
     # than a pixel at 32 px, is drawn whole or not at all (it halves the rendering speed at 32 px).
     multisampling: bool = False
+    # Draw every frame at this many times --image_size and average each block into a pixel (1: off):
+    # the goal marker then shades its pixels by how much of them it covers; 4 renders 128 px frames
+    # for 32 px data, faster than --multisampling at 32 px.
+    supersampling: int = 1
     # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.
     use_videos: bool = False
     # zlib level of the PNG frames (0-9; without --use_videos), as for `lorel`.
@@ -167,6 +171,7 @@ class Mt10ConvertConfig:
         _check_repo_id(self.repo_id)
         _check_positive("episodes_per_task", self.episodes_per_task)
         _check_positive("image_size", self.image_size)
+        _check_positive("supersampling", self.supersampling)
         _check_positive("workers", self.workers)
         _check_positive("part_episodes", self.part_episodes)
         _check_shards(self.num_shards, self.shard_index, self.push_to_hub)

@@ -186,7 +186,9 @@ def write_mt10_part(part: Mt10Part, dataset_root: Path) -> dict:
     try:
         for spec in part.specs:
             if spec.task not in envs:
-                envs[spec.task] = make_env(spec.task, cfg.image_size, cfg.fast_rendering, cfg.multisampling)
+                envs[spec.task] = make_env(
+                    spec.task, cfg.image_size, cfg.fast_rendering, cfg.multisampling, cfg.supersampling
+                )
             result = collect_slot(spec, envs[spec.task])
             tally = tallies.setdefault(spec.task, TaskTally())
             tally.attempts += result.attempts
@@ -249,6 +251,9 @@ def _rendering(cfg: Mt10ConvertConfig) -> str:
         quality = "the shadows off (`model.vis.quality.shadowsize = 0`) and the scenes' 4x multisampling"
     else:
         quality = "shadows and multisampling off (`model.vis.quality.shadowsize = 0`, `offsamples = 0`)"
+    if cfg.supersampling > 1:
+        size = cfg.image_size * cfg.supersampling
+        quality += f", drawn at {size}x{size} and averaged over {cfg.supersampling}x{cfg.supersampling} blocks"
     return (
         f"camera `{CAMERA_NAME}` moved to {CORNER2_POSITION} and flipped on both axes as in lerobot's "
         f"MetaworldEnv, rendered at {cfg.image_size}x{cfg.image_size} with {quality}"

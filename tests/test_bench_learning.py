@@ -109,13 +109,20 @@ def test_goal_state_reaches_the_data_the_policy_and_the_env(bench, tmp_path, mon
     assert "--env.goal_state=true" in evaluate
 
 
-def test_multisampling_reaches_the_data_and_the_env(bench, tmp_path, monkeypatch):
+def test_multisampling_and_supersampling_reach_the_data_and_the_env(bench, tmp_path, monkeypatch):
     commands = []
     monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
-    for multisampling in (False, True):
-        stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, multisampling=multisampling))
+    for multisampling, supersampling in ((False, 1), (True, 3)):
+        config = bench.LearningBenchmarkConfig(
+            output_dir=tmp_path, multisampling=multisampling, supersampling=supersampling
+        )
+        stages = bench.Stages(config)
         stages.collect("held_out", episodes=2, seed=1)
         stages.evaluate("skilldiffuser", seed=0)
     collect_off, evaluate_off, collect_on, evaluate_on = commands
     assert "--multisampling=false" in collect_off and "--env.multisampling=false" in evaluate_off
+    assert "--supersampling=1" in collect_off and "--env.supersampling=1" in evaluate_off
     assert "--multisampling=true" in collect_on and "--env.multisampling=true" in evaluate_on
+    assert "--supersampling=3" in collect_on and "--env.supersampling=3" in evaluate_on
+    with pytest.raises(ValueError, match="--supersampling must be at least 1"):
+        bench.LearningBenchmarkConfig(output_dir=tmp_path, supersampling=0)

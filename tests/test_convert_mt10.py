@@ -233,12 +233,12 @@ def test_fast_rendering_turns_off_shadows_and_multisampling():
     assert not np.array_equal(fast_image, full_image)
 
 
-def test_multisampling_keeps_the_goal_marker_in_every_fast_frame():
-    """Without multisampling the sub-pixel goal marker of reach vanishes from some frames; with it, from none."""
+def test_multisampling_and_supersampling_keep_the_goal_marker_in_every_fast_frame():
+    """Without either the sub-pixel goal marker of reach vanishes from some frames; with each, from none."""
     marker_pixels = {}
-    for multisampling in (False, True):
-        env = make_env("reach-v3", 32, multisampling=multisampling)
-        assert (env.model.vis.quality.shadowsize, env.model.vis.quality.offsamples) == (0, 4 if multisampling else 0)
+    for name, options in {"none": {}, "multi": {"multisampling": True}, "super": {"supersampling": 4}}.items():
+        env = make_env("reach-v3", 32, **options)
+        assert env.model.vis.quality.offsamples == (4 if name == "multi" else 0)
         goal = env.model.site("goal").id
         counts = []
         for seed in range(8):
@@ -248,11 +248,26 @@ def test_multisampling_keeps_the_goal_marker_in_every_fast_frame():
             env.model.site_rgba[goal, 3] = 0.0
             without_marker = observe(env, raw_observation).image.astype(int)
             env.model.site_rgba[goal, 3] = 1.0
+            assert with_marker.shape == (32, 32, 3)
             counts.append(int((np.abs(with_marker - without_marker).max(-1) > 8).sum()))
         env.close()
-        marker_pixels[multisampling] = counts
-    assert min(marker_pixels[True]) >= 1
-    assert min(marker_pixels[False]) == 0
+        marker_pixels[name] = counts
+    assert min(marker_pixels["multi"]) >= 1 and min(marker_pixels["super"]) >= 1
+    assert min(marker_pixels["none"]) == 0
+
+
+def test_supersampled_frames_are_block_averages_of_larger_frames():
+    factor, seed = 4, 5
+    supersampled, large = make_env("reach-v3", 16, supersampling=factor), make_env("reach-v3", 16 * factor)
+    frame = observe(supersampled, reset_env(supersampled, seed)).image
+    large_frame = observe(large, reset_env(large, seed)).image.astype(np.float32)
+    supersampled.close()
+    large.close()
+    expected = np.round(large_frame.reshape(16, factor, 16, factor, 3).mean((1, 3))).astype(np.uint8)
+    assert frame.shape == (16, 16, 3) and frame.dtype == np.uint8
+    np.testing.assert_array_equal(frame, expected)
+    with pytest.raises(ValueError, match="supersampling must be at least 1"):
+        make_env("reach-v3", 16, supersampling=0)
 
 
 def test_instructions_cover_the_ten_mt10_tasks():
@@ -283,6 +298,9 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
     assert "the shadows off (`model.vis.quality.shadowsize = 0`) and the scenes' 4x multisampling" in card_description(
         multisampled, tallies
     )
+    supersampled = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", image_size=32, supersampling=4)
+    assert "drawn at 128x128 and averaged over 4x4 blocks" in card_description(supersampled, tallies)
+    assert "averaged" not in card
 
 
 @pytest.mark.parametrize(
@@ -294,6 +312,7 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
         ("--episodes_per_task=0", "--episodes_per_task=0: expected a positive integer"),
         ("--episodes_per_task=-3", "--episodes_per_task=-3: expected a positive integer"),
         ("--workers=0", "--workers=0: expected a positive integer"),
+        ("--supersampling=0", "--supersampling=0: expected a positive integer"),
         ("--action_noise=-0.1", "--action_noise=-0.1: expected 0 or more"),
     ],
 )

@@ -9,8 +9,8 @@ Compared with lerobot's own `--env.type=metaworld`:
   or lerobot's (`--env.instructions=lerobot`);
 - frames are `--env.image_size` pixels square (default 128, what `skilldiffuser-convert mt10`
   records) and rendered without shadows or multisampling (`--env.fast_rendering=true`), several
-  times faster on a CPU (`--env.multisampling=true` keeps the multisampling, as the converter's
-  `--multisampling`);
+  times faster on a CPU (`--env.multisampling=true` keeps the multisampling and
+  `--env.supersampling=K` averages frames drawn K times larger, as the converter's options);
 - episodes last at most `--env.episode_length` steps;
 - with `--env.goal_state=true`, observations also carry `environment_state`: the task's goal
   position (Meta-World's observation[36:39]; `skilldiffuser-convert mt10 --goal_state=true` records it).
@@ -55,6 +55,8 @@ class MT10EnvConfig(EnvConfig):
     fast_rendering: bool = True
     # With fast_rendering, keep the scene's 4x multisampling (as the converter's --multisampling).
     multisampling: bool = False
+    # Draw frames at this many times image_size and average them down (as the converter's --supersampling).
+    supersampling: int = 1
     # Also observe `environment_state`: the task's goal position (x, y, z), as the converter's --goal_state.
     goal_state: bool = False
     features: dict[str, PolicyFeature] = field(
@@ -74,6 +76,8 @@ class MT10EnvConfig(EnvConfig):
             raise ValueError(f"`episode_length` must be in [1, {MAX_EPISODE_STEPS}]. Got {self.episode_length=}")
         if self.image_size < 1:
             raise ValueError(f"`image_size` must be positive. Got {self.image_size=}")
+        if self.supersampling < 1:
+            raise ValueError(f"`supersampling` must be positive. Got {self.supersampling=}")
         self.tasks()  # validates the task list
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,))
         self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
@@ -91,6 +95,7 @@ class MT10EnvConfig(EnvConfig):
             "instructions": self.instructions,
             "fast_rendering": self.fast_rendering,
             "multisampling": self.multisampling,
+            "supersampling": self.supersampling,
             "goal_state": self.goal_state,
         }
 

@@ -27,6 +27,7 @@ class MT10Env(MetaworldEnv):
         fast_rendering: bool,
         goal_state: bool = False,
         multisampling: bool = False,
+        supersampling: int = 1,
     ):
         super().__init__(
             task=task, obs_type="pixels_agent_pos", observation_width=image_size, observation_height=image_size
@@ -34,6 +35,7 @@ class MT10Env(MetaworldEnv):
         self.image_size = image_size
         self.fast_rendering = fast_rendering
         self.multisampling = multisampling
+        self.supersampling = supersampling
         self.task_description = instruction(self.task, instructions)
         self._max_episode_steps = episode_length
         self.goal_state = goal_state
@@ -43,7 +45,9 @@ class MT10Env(MetaworldEnv):
 
     def _ensure_env(self) -> None:
         if self._env is None:
-            self._env = make_env(self.task, self.image_size, self.fast_rendering, self.multisampling)
+            self._env = make_env(
+                self.task, self.image_size, self.fast_rendering, self.multisampling, self.supersampling
+            )
 
     def _format_raw_obs(self, raw_obs: np.ndarray) -> dict:
         observation = super()._format_raw_obs(raw_obs)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import metaworld
 import numpy as np
+from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
 from .gl import default_to_headless_gl
@@ -31,18 +32,52 @@ class MetaworldObservation:
     goal: np.ndarray  # (3,) float32: the task's goal position
 
 
-def make_env(task: str, image_size: int, fast_rendering: bool = True, multisampling: bool = False) -> SawyerXYZEnv:
+class SupersampledRenderer(MujocoRenderer):
+    """gymnasium's MuJoCo renderer drawing `factor` times the frame size, each factor x factor block averaged.
+
+    Written here because neither MuJoCo nor gymnasium supersamples: the frames keep their size, and
+    an object smaller than a pixel shades its pixel by the share of it that it covers.
+    """
+
+    def __init__(self, renderer: MujocoRenderer, factor: int):
+        super().__init__(
+            renderer.model,
+            renderer.data,
+            renderer.default_cam_config,
+            renderer.width * factor,
+            renderer.height * factor,
+            renderer.max_geom,
+            camera_id=renderer.camera_id,
+            visual_options=renderer._vopt,
+        )
+        self.factor = factor
+
+    def render(self, render_mode: str | None) -> np.ndarray:
+        frame = super().render(render_mode)  # (factor * H, factor * W, 3) uint8
+        height, width, channels = frame.shape[0] // self.factor, frame.shape[1] // self.factor, frame.shape[2]
+        blocks = frame.reshape(height, self.factor, width, self.factor, channels).astype(np.float32)
+        return np.round(blocks.mean(axis=(1, 3))).astype(np.uint8)  # (H, W, 3)
+
+
+def make_env(
+    task: str, image_size: int, fast_rendering: bool = True, multisampling: bool = False, supersampling: int = 1
+) -> SawyerXYZEnv:
     """The metaworld v3 env of `task`, set up like lerobot's MetaworldEnv, rendering image_size^2 frames.
 
     With `fast_rendering` the shadow map is off, and so is the scene's 4x multisampling unless
     `multisampling`: without it a goal marker smaller than a pixel is drawn whole or not at all.
-    MUJOCO_GL follows `envs.gl`.
+    With `supersampling` = k > 1 every frame is drawn at k times its size and averaged down (k^2
+    samples a pixel). MUJOCO_GL follows `envs.gl`.
     """
+    if supersampling < 1:
+        raise ValueError(f"supersampling must be at least 1. Got {supersampling}")
     default_to_headless_gl()
     benchmark = metaworld.MT1(task, seed=LEROBOT_MT1_SEED)
     env = benchmark.train_classes[task](
         render_mode="rgb_array", camera_name=CAMERA_NAME, width=image_size, height=image_size
     )
+    if supersampling > 1:  # before the first render, which creates the renderer's context
+        env.mujoco_renderer = SupersampledRenderer(env.mujoco_renderer, supersampling)
     env.set_task(benchmark.train_tasks[0])
     env.model.cam_pos[env.model.camera(CAMERA_NAME).id] = CORNER2_POSITION
     if fast_rendering:  # both are read when the renderer is created, at the first render
