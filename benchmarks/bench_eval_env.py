@@ -6,7 +6,8 @@ Steps each env with zero actions and prints the env steps per second (each step 
 observation frame) and the ratios against lerobot's env. Our env is timed at lerobot's 480x480
 with and without fast rendering (no shadow map, no multisampling), with fast rendering at the
 converter's default 128x128 and at the CPU configs' 32x32, and at 32x32 with fast rendering that
-keeps the multisampling (`--env.multisampling=true`), so that the effect of each choice shows.
+keeps the multisampling (`--env.multisampling=true`) or averages 128x128 frames down
+(`--env.supersampling=4`), so that the effect of each choice shows.
 """
 
 import argparse
@@ -49,6 +50,7 @@ def main() -> None:
         "mt10, 128x128, fast rendering (default)": mt10(task=args.task, image_size=128),
         "mt10, 32x32, fast rendering": mt10(task=args.task, image_size=32),
         "mt10, 32x32, fast rendering + 4x MSAA": mt10(task=args.task, image_size=32, multisampling=True),
+        "mt10, 32x32, fast rendering, 4x supersampling": mt10(task=args.task, image_size=32, supersampling=4),
     }
     print(f"task {args.task}, {args.steps} steps per env, MUJOCO_GL={os.environ['MUJOCO_GL']}")
     baseline = None
