@@ -270,6 +270,16 @@ def test_supersampled_frames_are_block_averages_of_larger_frames():
         make_env("reach-v3", 16, supersampling=0)
 
 
+def test_supersampling_beyond_the_offscreen_buffer_draws_the_whole_frame():
+    """800x800 frames do not fit the scenes' 640x480 offscreen buffer: make_env enlarges it."""
+    supersampled, plain = make_env("reach-v3", 400, supersampling=2), make_env("reach-v3", 400)
+    frame = observe(supersampled, reset_env(supersampled, SEED)).image.astype(np.float32)
+    plain_frame = observe(plain, reset_env(plain, SEED)).image.astype(np.float32)
+    supersampled.close()
+    plain.close()
+    assert np.abs(frame - plain_frame).mean() < 5  # a clipped drawing leaves most of the frame dark
+
+
 def test_instructions_cover_the_ten_mt10_tasks():
     assert MT10_TASKS == tuple(MT10_V3) and set(MT10_TASKS) == set(PAPER_INSTRUCTIONS)
     assert FPS == SawyerXYZEnv.metadata["render_fps"] and MAX_EPISODE_STEPS == SawyerXYZEnv.max_path_length

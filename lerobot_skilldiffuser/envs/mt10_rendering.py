@@ -78,6 +78,10 @@ def make_env(
     )
     if supersampling > 1:  # before the first render, which creates the renderer's context
         env.mujoco_renderer = SupersampledRenderer(env.mujoco_renderer, supersampling)
+        # MuJoCo's offscreen buffer (640x480 in these scenes) must hold the larger frames.
+        visual = env.model.vis.global_
+        visual.offwidth = max(visual.offwidth, image_size * supersampling)
+        visual.offheight = max(visual.offheight, image_size * supersampling)
     env.set_task(benchmark.train_tasks[0])
     env.model.cam_pos[env.model.camera(CAMERA_NAME).id] = CORNER2_POSITION
     if fast_rendering:  # both are read when the renderer is created, at the first render
