@@ -68,7 +68,7 @@ class BenchConfig:
     lorel_episodes: str = "1000,4000"
     # Comma-separated worker counts, each run on every LOReL size.
     workers: str = "1,2"
-    # Also time a conversion of the largest file killed at 60% and resumed.
+    # Also time a conversion of the largest file killed at 60 percent of the way and resumed.
     resume: bool = True
     # Episodes per MT10 task (0 skips the MT10 part).
     mt10_episodes_per_task: int = 5

@@ -146,7 +146,7 @@ class Mt10ConvertConfig:
     # Render without shadows and multisampling: several times faster on a CPU renderer.
     fast_rendering: bool = True
     # With --fast_rendering, keep the scene's 4x multisampling: without it the goal marker, smaller
-    # than a pixel at 32 px, is drawn whole or not at all (at 32 px it costs the env about 45% of its speed).
+    # than a pixel at 32 px, is drawn whole or not at all (at 32 px it costs the env about 45 percent of its speed).
     multisampling: bool = False
     # Draw every frame at this many times --image_size and average each block into a pixel (1: off):
     # the goal marker then shades its pixels by how much of them it covers; 4 renders 128 px frames
