@@ -80,6 +80,10 @@ class LearningBenchmarkConfig:
     # --goal_state=true`), the envs observe it (`--env.goal_state=true`), SkillDiffuser embeds it
     # (`--policy.use_env_state=true`) and lerobot's diffusion policy reads it as its environment state.
     goal_state: bool = False
+    # Train SkillDiffuser's goal read-out at this weight (`--policy.goal_readout_loss_weight`; 0: off):
+    # the data record the goal as a training-only target, the policy and its envs never observe it.
+    # SkillDiffuser only: lerobot's diffusion policy would read the recorded goal as an input.
+    goal_readout: float = 0.0
     # Render the data and the envs with the scene's 4x multisampling (`skilldiffuser-convert mt10
     # --multisampling=true`, `--env.multisampling=true`); without it the goal marker, smaller than a
     # pixel at 32 px, is drawn whole or not at all.
@@ -127,6 +131,13 @@ class LearningBenchmarkConfig:
             raise ValueError(f"--image_size must be at least 1. Got {self.image_size}")
         if self.action_noise < 0:
             raise ValueError(f"--action_noise must be 0 or more. Got {self.action_noise}")
+        if self.goal_readout < 0:
+            raise ValueError(f"--goal_readout must be 0 or more. Got {self.goal_readout}")
+        if self.goal_readout > 0 and "diffusion" in self.policies:
+            raise ValueError(
+                "--goal_readout needs --policies='[skilldiffuser]': lerobot's diffusion policy would read the "
+                "goal recorded for the read-out as an input"
+            )
         if self.supersampling < 1:
             raise ValueError(f"--supersampling must be at least 1. Got {self.supersampling}")
         if self.jobs < 1 or self.threads < 1:
@@ -199,7 +210,7 @@ class Stages:
                 f"--tasks={self.cfg.task_list.replace(HEADLINE_TASKS, 'all')}",
                 f"--episodes_per_task={episodes}", f"--image_size={self.image_size}",
                 f"--workers={self.cfg.workers}", f"--seed={seed}", f"--action_noise={action_noise}",
-                f"--goal_state={str(self.cfg.goal_state).lower()}",
+                f"--goal_state={str(self.cfg.goal_state or self.cfg.goal_readout > 0).lower()}",
                 f"--multisampling={str(self.cfg.multisampling).lower()}",
                 f"--supersampling={self.cfg.supersampling}", "--overwrite=true",
             ],
@@ -227,6 +238,11 @@ class Stages:
                 *([] if steps is None else [f"--steps={steps}", f"--save_freq={steps}"]),
                 *([f"--policy.image_size={self.image_size}"] if policy == "skilldiffuser" else []),
                 *(["--policy.use_env_state=true"] if policy == "skilldiffuser" and self.cfg.goal_state else []),
+                *(
+                    [f"--policy.goal_readout_loss_weight={self.cfg.goal_readout}"]
+                    if policy == "skilldiffuser" and self.cfg.goal_readout > 0
+                    else []
+                ),
                 *shlex.split(getattr(self.cfg, f"{policy}_train_args")),
             ],
             self.checkpoint(policy, seed),
@@ -354,6 +370,8 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
         f"scripted-expert episodes per task at {stages.image_size} px"
         + (f" (executed with action noise {cfg.action_noise})" if cfg.action_noise else "")
         + (", with the task's goal position observed (--goal_state)" if cfg.goal_state else "")
+        + (f", SkillDiffuser trained to read the goal out of its latents (--goal_readout={cfg.goal_readout})"
+           if cfg.goal_readout else "")
         + (", rendered with 4x multisampling (--multisampling)" if cfg.multisampling else "")
         + (f", drawn {cfg.supersampling}x larger and averaged (--supersampling)" if cfg.supersampling > 1 else "")
         + f"; {steps}. "

@@ -131,6 +131,13 @@ class SkillDiffuserConfig(PreTrainedConfig):
             chunks. Inverse dynamics needs only what separates one action from the next; a
             chunk's later actions depend on where the hand is going (reach's goal), and this loss
             asks the encoder to show it. Training only: actions still come from the plan.
+        goal_readout_loss_weight: Weight of an auxiliary loss (0: off, as in the paper): a linear
+            read-out predicts the (normalized) `observation.environment_state` of the data from
+            each planned latent state. For MT10 converted with `--goal_state=true` that is the
+            task's goal, which the frames show only as a marker of a pixel or less; the loss asks
+            the encoder to put it into the latents the planner plans over. Training only: the
+            policy does not read the feature (unless `use_env_state`), so its envs need not
+            observe it.
         plan_quality_every / plan_quality_batch_size: Every this many training steps (0: never),
             sample plans for the first chunks of the batch and log the plan quality, the first
             action's plan quality and the skill-task mutual information (see `diagnostics`). Keep it
@@ -219,6 +226,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     # Loss.
     diffusion_loss_weight: float = 0.005
     behavior_cloning_loss_weight: float = 0.0
+    goal_readout_loss_weight: float = 0.0
 
     # Plan quality logged during training (0: never), on this many chunks of the batch.
     plan_quality_every: int = 500
@@ -294,10 +302,9 @@ class SkillDiffuserConfig(PreTrainedConfig):
             raise ValueError(f"`prediction_type` must be one of {PREDICTION_TYPES}. Got {self.prediction_type=}")
         if not 0.0 <= self.codebook_dead_code_ratio < 1.0:
             raise ValueError(f"`codebook_dead_code_ratio` must be in [0, 1). Got {self.codebook_dead_code_ratio=}")
-        if self.behavior_cloning_loss_weight < 0.0:
-            raise ValueError(
-                f"`behavior_cloning_loss_weight` must be at least 0. Got {self.behavior_cloning_loss_weight=}"
-            )
+        for name in ("behavior_cloning_loss_weight", "goal_readout_loss_weight"):
+            if getattr(self, name) < 0.0:
+                raise ValueError(f"`{name}` must be at least 0. Got {name}={getattr(self, name)}")
         if not 0.0 <= self.condition_dropout < 1.0:
             raise ValueError(f"`condition_dropout` must be in [0, 1). Got {self.condition_dropout=}")
         if self.num_skills < 2:
@@ -367,6 +374,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
             raise ValueError(
                 "`use_env_state=true` needs an `observation.environment_state` input feature, and there is none "
                 "(MT10: convert with `--goal_state=true`)."
+            )
+        if self.goal_readout_loss_weight > 0 and self.env_state_feature is None:
+            raise ValueError(
+                "`goal_readout_loss_weight` > 0 needs an `observation.environment_state` feature in the data, "
+                "and there is none (MT10: convert with `--goal_state=true`)."
             )
         for key, feature in self.image_features.items():
             if len(feature.shape) != 3:

@@ -181,6 +181,12 @@ class SkillDiffuserModel(nn.Module):
             if config.behavior_cloning_loss_weight > 0
             else None
         )
+        # Training only (see `goal_readout_loss_weight`): the environment state from each latent.
+        self.goal_readout_head = (
+            nn.Linear(config.hidden_dim, config.env_state_feature.shape[0])
+            if config.goal_readout_loss_weight > 0
+            else None
+        )
         # The EMA copy that plans: every trained network, not the planner alone. The planner's
         # targets are the encoder's latents, which move as the encoder trains; a planner averaged
         # over past steps only fits latents averaged the same way, and the inverse dynamics that
@@ -200,7 +206,7 @@ class SkillDiffuserModel(nn.Module):
         config = self.config
         return [
             {"params": _trainable(self.planner)},
-            {"params": _trainable(self.observation_encoder), "lr": config.observation_encoder_lr},
+            {"params": _trainable(self.observation_encoder, *self.readout_heads), "lr": config.observation_encoder_lr},
             {"params": _trainable(self.skill_predictor, self.codebook), "lr": config.skill_predictor_lr},
             {"params": _trainable(*self.action_heads), "lr": config.inverse_dynamics_lr},
         ]
@@ -209,6 +215,11 @@ class SkillDiffuserModel(nn.Module):
     def action_heads(self) -> list[nn.Module]:
         """The networks that decode actions from latents: inverse dynamics, and the cloning head when on."""
         return [head for head in (self.inverse_dynamics, self.behavior_cloning_head) if head is not None]
+
+    @property
+    def readout_heads(self) -> list[nn.Module]:
+        """The training-only heads that read a non-action target out of the latents: the goal read-out when on."""
+        return [] if self.goal_readout_head is None else [self.goal_readout_head]
 
     # Latent states and skills.
 
@@ -301,6 +312,13 @@ class SkillDiffuserModel(nn.Module):
             behavior_cloning_loss = _masked_mse(cloned_actions, batch[ACTION], action_is_pad)
             loss = loss + config.behavior_cloning_loss_weight * behavior_cloning_loss
             info["behavior_cloning_loss"] = behavior_cloning_loss.item()
+        if self.goal_readout_head is not None:
+            if OBS_ENV_STATE not in batch:
+                raise ValueError(f"`goal_readout_loss_weight` > 0 needs `{OBS_ENV_STATE}` in the training batch.")
+            goal = batch[OBS_ENV_STATE][:, n_obs - 1 :]  # (B, H, env_dim): the plan's frames
+            goal_readout_loss = _masked_mse(self.goal_readout_head(latents), goal, plan_is_pad)
+            loss = loss + config.goal_readout_loss_weight * goal_readout_loss
+            info["goal_readout_loss"] = goal_readout_loss.item()
         # `planner_ema_step` counts the optimizer steps before this one: probing on the last step of
         # each `plan_quality_every` lands the numbers in lerobot-train's log of that step.
         step = int(self.planner_ema_step)

@@ -109,6 +109,25 @@ def test_goal_state_reaches_the_data_the_policy_and_the_env(bench, tmp_path, mon
     assert "--env.goal_state=true" in evaluate
 
 
+def test_goal_readout_records_the_goal_for_skilldiffusers_training_only(bench, tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    config = bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_readout=0.5, policies=["skilldiffuser"])
+    stages = bench.Stages(config)
+    stages.collect("train", episodes=2, seed=0)
+    stages.train("skilldiffuser", seed=0)
+    stages.evaluate("skilldiffuser", seed=0)
+    collect, train, evaluate = commands
+    assert "--goal_state=true" in collect  # the target is recorded
+    assert "--policy.goal_readout_loss_weight=0.5" in train
+    assert not any("use_env_state" in flag for flag in train)  # but not read
+    assert "--env.goal_state=false" in evaluate  # nor observed
+    with pytest.raises(ValueError, match=r"--goal_readout needs --policies='\[skilldiffuser\]'"):
+        bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_readout=0.5)
+    with pytest.raises(ValueError, match="--goal_readout must be 0 or more"):
+        bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_readout=-1.0, policies=["skilldiffuser"])
+
+
 def test_multisampling_and_supersampling_reach_the_data_and_the_env(bench, tmp_path, monkeypatch):
     commands = []
     monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)

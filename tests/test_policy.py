@@ -530,6 +530,48 @@ def test_environment_state_without_the_feature_is_a_clear_config_error(text_enco
         tiny_config(text_encoder, use_env_state=True).validate_features()
 
 
+def test_goal_readout_reads_the_environment_state_out_of_each_latent_and_trains_the_encoder(text_encoder):
+    assert SkillDiffuserPolicy(goal_config(text_encoder)).model.goal_readout_head is None  # the paper's
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(goal_config(text_encoder, goal_readout_loss_weight=0.5))
+    config, model = policy.config, policy.model
+    assert OBS_ENV_STATE not in config.observation_keys  # a training target, not an input
+    batch = training_batch(config)
+    batch[OBS_ENV_STATE] = torch.randn(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)
+    head_inputs = []
+    model.goal_readout_head.register_forward_pre_hook(lambda module, args: head_inputs.append(args[0]))
+    policy.eval()  # no codebook update, so that both forwards see the same model
+    torch.manual_seed(1)  # and the same diffusion noise
+    loss, info = policy.forward(batch)
+    (latents,) = head_inputs
+    assert latents.shape == (BATCH, config.horizon, config.hidden_dim)  # every planned state
+    goal = batch[OBS_ENV_STATE][:, config.n_obs_steps - 1 :]  # the planned states' own frames
+    expected = F.mse_loss(model.goal_readout_head(latents), goal)
+    assert info["goal_readout_loss"] == pytest.approx(float(expected), rel=1e-5)
+    config.goal_readout_loss_weight = 0.0  # the same model, the term weighted out
+    torch.manual_seed(1)
+    loss_without, _ = policy.forward(batch)
+    assert (loss - loss_without).item() == pytest.approx(0.5 * info["goal_readout_loss"], rel=1e-4)
+    config.goal_readout_loss_weight = 0.5
+    model.zero_grad()
+    model.goal_readout_head(latents).sum().backward()
+    assert sum(p.grad.abs().sum() for p in model.observation_encoder.parameters()) > 0
+    assert all(p.grad is None for p in model.planner.parameters())
+    encoder_group = {id(p) for p in policy.get_optim_params()[1]["params"]}
+    assert {id(p) for p in model.goal_readout_head.parameters()} <= encoder_group
+    assert policy.select_action(rollout_batch()).shape == (BATCH, ACTION_DIM)  # rollouts need no goal
+    del batch[OBS_ENV_STATE]
+    with pytest.raises(ValueError, match="goal_readout_loss_weight"):
+        policy.forward(batch)
+
+
+def test_goal_readout_without_the_feature_or_below_zero_is_a_clear_config_error(text_encoder):
+    with pytest.raises(ValueError, match="goal_readout_loss_weight.*--goal_state=true"):
+        tiny_config(text_encoder, goal_readout_loss_weight=0.5).validate_features()
+    with pytest.raises(ValueError, match="goal_readout_loss_weight` must be at least 0"):
+        tiny_config(text_encoder, goal_readout_loss_weight=-0.1)
+
+
 def test_missing_images_are_a_clear_config_error(text_encoder):
     config = tiny_config(text_encoder)
     config.input_features = {"observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,))}
