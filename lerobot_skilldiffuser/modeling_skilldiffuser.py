@@ -10,6 +10,9 @@ Where gradients flow (one backward of commitment + lambda * diffusion + inverse 
   as in the paper, so the planner cannot reshape its own targets.
 - inverse-dynamics loss: inverse-dynamics MLP and the observation encoder (its latents are not
   detached: this is what makes the latent states action-predictive).
+- training-only auxiliary losses, when weighted in: behavior cloning (an action chunk from its
+  first latent) and goal read-out (`observation.environment_state` from each planned latent) train
+  their heads and the observation encoder.
 - the frozen text encoder gets no gradient (its features are cached per instruction).
 """
 
