@@ -55,6 +55,9 @@ class ProbeConfig:
     checkpoint: Path | None = None
     task: str = "reach-v3"
     image_size: int = 32
+    # The rendering the policy was trained on (`skilldiffuser-convert mt10 --multisampling/--supersampling`).
+    multisampling: bool = False
+    supersampling: int = 1
     episodes: int = 10
     # A converted MT10 dataset: roll out from its own episodes' seeds of `task` instead of the eval seeds.
     training_data: Path | None = None
@@ -68,8 +71,10 @@ class ProbeConfig:
             raise ValueError("Give the policy to probe: --checkpoint=RUN/checkpoints/last/pretrained_model")
         if self.task not in TASK_POLICY_MAPPING:
             raise ValueError(f"No scripted expert for task {self.task!r}; metaworld has one for each v3 task.")
-        if self.episodes < 1 or self.image_size < 1 or not 1 <= self.max_steps <= MAX_EPISODE_STEPS:
-            raise ValueError(f"--episodes and --image_size must be positive, --max_steps in [1, {MAX_EPISODE_STEPS}].")
+        if min(self.episodes, self.image_size, self.supersampling) < 1 or not 1 <= self.max_steps <= MAX_EPISODE_STEPS:
+            raise ValueError(
+                f"--episodes, --image_size and --supersampling must be positive, --max_steps in [1, {MAX_EPISODE_STEPS}]."
+            )
         if len(self.windows) < 2 or self.windows != sorted(self.windows):
             raise ValueError(f"--windows must be at least two increasing step edges, got {self.windows}.")
 
@@ -94,7 +99,15 @@ def training_seeds(dataset_root: Path, task: str, episodes: int) -> list[int]:
     return seeds[:episodes]
 
 
-def rollouts(act: Actor, task: str, image_size: int, seeds: list[int], max_steps: int) -> list[Episode]:
+def rollouts(
+    act: Actor,
+    task: str,
+    image_size: int,
+    seeds: list[int],
+    max_steps: int,
+    multisampling: bool = False,
+    supersampling: int = 1,
+) -> list[Episode]:
     """One episode per seed, all stepped together (the actor sees the whole batch at every step).
 
     Not lerobot-eval's `rollout`: the expert reads metaworld's raw 39-d observation (the goal and the
@@ -103,7 +116,7 @@ def rollouts(act: Actor, task: str, image_size: int, seeds: list[int], max_steps
     An episode ends at success or after `max_steps` actions; an ended env is not stepped again, and
     the actor keeps seeing its last frame, so that a batched policy's per-env history stays aligned.
     """
-    envs = [make_env(task, image_size) for _ in seeds]
+    envs = [make_env(task, image_size, multisampling=multisampling, supersampling=supersampling) for _ in seeds]
     expert = TASK_POLICY_MAPPING[task]()
     raw = [reset_env(env, seed) for env, seed in zip(envs, seeds, strict=True)]
     frames = [observe(env, observation) for env, observation in zip(envs, raw, strict=True)]
@@ -225,7 +238,8 @@ def main(cfg: ProbeConfig) -> None:
     act, reset = policy_actor(cfg.checkpoint, cfg.task, cfg.image_size)
     set_seed(cfg.seed)
     reset()
-    summary = summarize(rollouts(act, cfg.task, cfg.image_size, seeds, cfg.max_steps), cfg.windows)
+    episodes = rollouts(act, cfg.task, cfg.image_size, seeds, cfg.max_steps, cfg.multisampling, cfg.supersampling)
+    summary = summarize(episodes, cfg.windows)
     print(format_report(summary, cfg.task, seeds_from))
 
 

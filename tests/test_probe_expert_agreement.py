@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lerobot_skilldiffuser.envs.mt10_rendering import make_env, reset_env
+from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
 from tiny_setup import load_benchmark, untrained_env_policy
 
 TASK = "reach-v3"
@@ -75,6 +75,22 @@ def test_summary_windows_average_the_steps_they_hold(probe):
     assert summary["closest_approach_median"] == pytest.approx((0.1 + 0.02) / 2)
 
 
+def test_rollouts_render_as_the_policy_was_trained(probe):
+    """With --supersampling the actor sees the supersampled env's frames, not the plain ones."""
+    seen = []
+
+    def still(images, states, goals):
+        seen.append(images)
+        return np.zeros((len(states), 4))
+
+    probe.rollouts(still, TASK, IMAGE_SIZE, SEEDS[:1], max_steps=1, supersampling=2)
+    env = make_env(TASK, IMAGE_SIZE, supersampling=2)
+    expected = observe(env, reset_env(env, SEEDS[0])).image
+    plain = make_env(TASK, IMAGE_SIZE)
+    np.testing.assert_array_equal(seen[0][0], expected)
+    assert not np.array_equal(seen[0][0], observe(plain, reset_env(plain, SEEDS[0])).image)
+
+
 def test_a_saved_checkpoint_is_probed_and_reported(probe, text_encoder, tmp_path):
     policy, preprocessor, postprocessor = untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4)
     policy.save_pretrained(tmp_path)
@@ -107,6 +123,7 @@ def test_training_seeds_come_from_the_conversion_report(probe, tmp_path):
         ({}, "Give the policy to probe"),
         ({"checkpoint": Path("x"), "task": "fly-v3"}, "No scripted expert"),
         ({"checkpoint": Path("x"), "episodes": 0}, "must be positive"),
+        ({"checkpoint": Path("x"), "supersampling": 0}, "--supersampling must be positive"),
         ({"checkpoint": Path("x"), "windows": [0, 50, 7]}, "increasing"),
     ],
 )
