@@ -91,6 +91,30 @@ def test_mt10_env_observes_the_goal_when_asked(text_encoder):
     assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)
 
 
+def test_mt10_env_goal_noise_offsets_the_observed_goal_once_per_episode():
+    noise, seed = 0.03, 3
+    env_cfg = MT10EnvConfig(task=TASK, image_size=32, goal_state=True, goal_noise=noise)
+    env = env_cfg.create_envs(n_envs=1)[TASK][0]
+    offsets = []
+    try:
+        for episode_seed in (seed, seed, seed + 1):
+            observation, _ = env.reset(seed=[episode_seed])
+            true_goal = env.call("_env")[0]._get_pos_goal()
+            first = observation["environment_state"][0] - true_goal
+            observation, *_ = env.step(np.zeros((1, 4)))
+            np.testing.assert_allclose(observation["environment_state"][0] - true_goal, first, atol=1e-9)
+            offsets.append(first)
+    finally:
+        env.close()
+    np.testing.assert_array_equal(offsets[0], offsets[1])  # the reset's seed draws the offset
+    assert not np.allclose(offsets[1], offsets[2])
+    assert 0 < np.abs(offsets[2]).max() < 6 * noise
+    with pytest.raises(ValueError, match="goal_noise"):
+        MT10EnvConfig(task=TASK, goal_state=True, goal_noise=-0.01)
+    with pytest.raises(ValueError, match="needs `goal_state=true`"):
+        MT10EnvConfig(task=TASK, goal_noise=0.01)
+
+
 def test_mt10_env_config_groups_and_options():
     config = MT10EnvConfig()
     assert config.tasks() == list(MT10_TASKS) and len(MT10_TASKS) == 10

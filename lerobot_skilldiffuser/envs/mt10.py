@@ -13,7 +13,9 @@ Compared with lerobot's own `--env.type=metaworld`:
   `--env.supersampling=K` averages frames drawn K times larger, as the converter's options);
 - episodes last at most `--env.episode_length` steps;
 - with `--env.goal_state=true`, observations also carry `environment_state`: the task's goal
-  position (Meta-World's observation[36:39]; `skilldiffuser-convert mt10 --goal_state=true` records it).
+  position (Meta-World's observation[36:39]; `skilldiffuser-convert mt10 --goal_state=true` records it),
+  and `--env.goal_noise=S` offsets it by a Gaussian error of S meters on each axis, drawn once per
+  episode (a goal known only as precisely as a perception would estimate it).
 Frames, camera, flip and `agent_pos` are those of the converter: both build their envs in
 `lerobot_skilldiffuser.envs.mt10_rendering`. This module stays light (no metaworld import), because
 lerobot imports the plugin at the start of every run.
@@ -59,6 +61,9 @@ class MT10EnvConfig(EnvConfig):
     supersampling: int = 1
     # Also observe `environment_state`: the task's goal position (x, y, z), as the converter's --goal_state.
     goal_state: bool = False
+    # With goal_state, add to the observed goal an offset drawn once per episode from a Gaussian of this
+    # standard deviation on each axis, in meters (0: the true goal). Success is still judged on the true goal.
+    goal_noise: float = 0.0
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
     )
@@ -78,6 +83,10 @@ class MT10EnvConfig(EnvConfig):
             raise ValueError(f"`image_size` must be positive. Got {self.image_size=}")
         if self.supersampling < 1:
             raise ValueError(f"`supersampling` must be positive. Got {self.supersampling=}")
+        if self.goal_noise < 0:
+            raise ValueError(f"`goal_noise` must be at least 0. Got {self.goal_noise=}")
+        if self.goal_noise > 0 and not self.goal_state:
+            raise ValueError("`goal_noise` perturbs the observed goal: it needs `goal_state=true`")
         self.tasks()  # validates the task list
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,))
         self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
@@ -97,6 +106,7 @@ class MT10EnvConfig(EnvConfig):
             "multisampling": self.multisampling,
             "supersampling": self.supersampling,
             "goal_state": self.goal_state,
+            "goal_noise": self.goal_noise,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:

@@ -15,7 +15,8 @@ class MT10Env(MetaworldEnv):
 
     Everything else (reset seeding, the corner2 flip, `agent_pos`, success and termination) is
     lerobot's; only the underlying metaworld env is built by `lerobot_skilldiffuser.envs.mt10_rendering`,
-    as the MT10 converter builds it. With `goal_state`, observations also carry the task's goal position.
+    as the MT10 converter builds it. With `goal_state`, observations also carry the task's goal position,
+    offset by `goal_noise` meters (standard deviation per axis) drawn at each reset from the reset's seed.
     """
 
     def __init__(
@@ -26,6 +27,7 @@ class MT10Env(MetaworldEnv):
         instructions: Instructions,
         fast_rendering: bool,
         goal_state: bool = False,
+        goal_noise: float = 0.0,
         multisampling: bool = False,
         supersampling: int = 1,
     ):
@@ -39,6 +41,9 @@ class MT10Env(MetaworldEnv):
         self.task_description = instruction(self.task, instructions)
         self._max_episode_steps = episode_length
         self.goal_state = goal_state
+        self.goal_noise = goal_noise
+        self._goal_noise_rng = np.random.default_rng()
+        self._goal_offset = np.zeros(GOAL_DIM)
         if goal_state:
             goal_space = spaces.Box(low=-1000.0, high=1000.0, shape=(GOAL_DIM,), dtype=np.float64)
             self.observation_space = spaces.Dict({**self.observation_space.spaces, GOAL_KEY: goal_space})
@@ -49,8 +54,14 @@ class MT10Env(MetaworldEnv):
                 self.task, self.image_size, self.fast_rendering, self.multisampling, self.supersampling
             )
 
+    def reset(self, seed: int | None = None, **kwargs) -> tuple[dict, dict]:
+        if seed is not None:
+            self._goal_noise_rng = np.random.default_rng(seed)
+        self._goal_offset = self._goal_noise_rng.normal(0.0, self.goal_noise, GOAL_DIM)
+        return super().reset(seed=seed, **kwargs)
+
     def _format_raw_obs(self, raw_obs: np.ndarray) -> dict:
         observation = super()._format_raw_obs(raw_obs)
         if self.goal_state:
-            observation[GOAL_KEY] = raw_obs[GOAL_SLICE]
+            observation[GOAL_KEY] = raw_obs[GOAL_SLICE] + self._goal_offset
         return observation
