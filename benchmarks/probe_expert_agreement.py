@@ -2,6 +2,7 @@
 
     python benchmarks/probe_expert_agreement.py --checkpoint=RUN/checkpoints/last/pretrained_model --task=reach-v3
     python benchmarks/probe_expert_agreement.py --checkpoint=... --training_data=outputs/bench_learning/data/train
+    python benchmarks/probe_expert_agreement.py --checkpoint=... --supersampling=4 --goal_readout=true
 
 Rolls a trained lerobot policy (SkillDiffuser, or any other type, lerobot's diffusion policy included)
 out on one MT10 task, observed exactly as `--env.type=mt10` observes it (the benchmark's camera and
@@ -11,6 +12,10 @@ policy's hand motion agrees with the expert's (the cosine of their xyz parts, an
 the task's own distance `obj_to_target` (for reach, the hand's distance to the goal); per episode,
 success and the closest approach. The offline plan quality scores a policy on the demos' states; this
 scores it on the states its own actions lead to, which is where a closed loop fails.
+
+With `--goal_readout=true` (a SkillDiffuser trained with `--policy.goal_readout_loss_weight`), every
+window also gives the median distance of the goal its read-out estimates from the current frame to the
+true goal and to the hand: does the policy's idea of the goal stay on the goal, or follow the hand?
 
 The reset seeds are the benchmark's evaluation seeds (from 100000, as `bench_learning.py` evaluates) by
 default; `--training_data=ROOT` takes the seeds of that dataset's own episodes of the task instead
@@ -33,6 +38,8 @@ from lerobot.envs.factory import make_env_pre_post_processors
 from lerobot.envs.metaworld import TASK_POLICY_MAPPING
 from lerobot.envs.utils import preprocess_observation
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.processor import NormalizerProcessorStep, TransitionKey, UnnormalizerProcessorStep
+from lerobot.processor.converters import create_transition
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE
 from lerobot.utils.random_utils import set_seed
 
@@ -45,9 +52,12 @@ EVAL_SEED = 100_000  # bench_learning.py's first evaluation seed (lerobot-eval -
 HAND_MOTION = slice(0, 3)  # the xyz part of a Meta-World action; the 4th is the gripper
 DISTANCE_KEY = "obj_to_target"  # metaworld's step info: the task's distance to its goal (reach: hand to goal)
 TASK_KEY = "task"  # the instruction's key in a policy batch, as lerobot-eval passes it
+OBSERVED = ("image", "agent_pos", "goal")  # what an actor is given of each env's `observe` at every step
 
 # An actor maps the current frames (B, S, S, 3) uint8, agent_pos (B, 4) and the task's goals (B, 3) to actions (B, 4).
 Actor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+# A goal estimator maps the current frames (B, S, S, 3) uint8 to goal positions (B, 3), in meters.
+GoalEstimator = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass
@@ -65,6 +75,8 @@ class ProbeConfig:
     # Edges of the windows of env steps the agreement is averaged over.
     windows: list[int] = field(default_factory=lambda: [0, 7, 25, 50, 100, 200, MAX_EPISODE_STEPS])
     seed: int = 0  # the policy's sampling noise
+    # Also track the goal that the checkpoint's goal read-out (`goal_readout_loss_weight` > 0) sees.
+    goal_readout: bool = False
 
     def __post_init__(self):
         if self.checkpoint is None:
@@ -86,6 +98,9 @@ class Episode:
     distances: np.ndarray  # (T,) the task's obj_to_target after each action
     policy_motion: np.ndarray  # (T, 3) the policy's hand motion
     expert_motion: np.ndarray  # (T, 3) the expert's hand motion at the same states
+    hand: np.ndarray | None = None  # (T, 3) the hand's position the policy acted from
+    goal: np.ndarray | None = None  # (3,) the task's goal
+    goal_estimates: np.ndarray | None = None  # (T, 3) the goal estimated from the frame the policy acted on
 
 
 def training_seeds(dataset_root: Path, task: str, episodes: int) -> list[int]:
@@ -107,6 +122,7 @@ def rollouts(
     max_steps: int,
     multisampling: bool = False,
     supersampling: int = 1,
+    estimate_goal: GoalEstimator | None = None,
 ) -> list[Episode]:
     """One episode per seed, all stepped together (the actor sees the whole batch at every step).
 
@@ -127,12 +143,19 @@ def rollouts(
         # Experts warn whenever an action exceeds [-1, 1]; only their direction and size are compared.
         warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
         for _ in range(max_steps):
-            actions = act(*(np.stack([getattr(f, name) for f in frames]) for name in ("image", "agent_pos", "goal")))
+            images, states, goals = (np.stack([getattr(f, key) for f in frames]) for key in OBSERVED)
+            estimates = np.full_like(goals, np.nan) if estimate_goal is None else estimate_goal(images)
+            actions = act(images, states, goals)
             for i in np.flatnonzero(alive):
                 expert_action = np.clip(expert.get_action(raw[i]), -1.0, 1.0)
                 raw[i], _, _, _, info = envs[i].step(actions[i].astype(np.float32))
+                records[i].append(
+                    (
+                        float(info[DISTANCE_KEY]), actions[i, HAND_MOTION], expert_action[HAND_MOTION],
+                        states[i, HAND_MOTION], estimates[i],
+                    )
+                )
                 frames[i] = observe(envs[i], raw[i])
-                records[i].append((float(info[DISTANCE_KEY]), actions[i, HAND_MOTION], expert_action[HAND_MOTION]))
                 success[i] = bool(info["success"])
                 alive[i] = not success[i]
             if not alive.any():
@@ -146,6 +169,9 @@ def rollouts(
             distances=np.array([r[0] for r in records[i]]),
             policy_motion=np.stack([r[1] for r in records[i]]),
             expert_motion=np.stack([r[2] for r in records[i]]),
+            hand=np.stack([r[3] for r in records[i]]),
+            goal=frames[i].goal,
+            goal_estimates=None if estimate_goal is None else np.stack([r[4] for r in records[i]]),
         )
         for i, seed in enumerate(seeds)
     ]
@@ -161,23 +187,28 @@ def summarize(episodes: list[Episode], windows: list[int]) -> dict:
     """Per window of env steps: agreement with the expert; per probe: success and closest approach."""
     rows = []
     for start, stop in itertools.pairwise(windows):
-        picked = [
-            (e.distances[start:stop], e.policy_motion[start:stop], e.expert_motion[start:stop]) for e in episodes
-        ]
-        picked = [p for p in picked if len(p[0])]
-        if not picked:
+        running = [e for e in episodes if len(e.distances[start:stop])]
+        if not running:
             continue
-        distances, policy, expert = (np.concatenate(parts) for parts in zip(*picked, strict=True))
-        rows.append(
-            {
-                "steps": [start, stop],
-                "episodes_running": len(picked),
-                "cosine": float(cosine(policy, expert).mean()),
-                "policy_norm": float(np.linalg.norm(policy, axis=-1).mean()),
-                "expert_norm": float(np.linalg.norm(expert, axis=-1).mean()),
-                "distance": float(distances.mean()),
-            }
+        distances, policy, expert = (
+            np.concatenate([getattr(e, name)[start:stop] for e in running])
+            for name in ("distances", "policy_motion", "expert_motion")
         )
+        row = {
+            "steps": [start, stop],
+            "episodes_running": len(running),
+            "cosine": float(cosine(policy, expert).mean()),
+            "policy_norm": float(np.linalg.norm(policy, axis=-1).mean()),
+            "expert_norm": float(np.linalg.norm(expert, axis=-1).mean()),
+            "distance": float(distances.mean()),
+        }
+        if all(e.goal_estimates is not None for e in running):
+            estimates = [e.goal_estimates[start:stop] for e in running]  # (T_w, 3) each
+            to_goal = [np.linalg.norm(g - e.goal, axis=-1) for g, e in zip(estimates, running, strict=True)]
+            to_hand = [np.linalg.norm(g - e.hand[start:stop], axis=-1) for g, e in zip(estimates, running, strict=True)]
+            row["readout_to_goal"] = float(np.median(np.concatenate(to_goal)))
+            row["readout_to_hand"] = float(np.median(np.concatenate(to_hand)))
+        rows.append(row)
     return {
         "episodes": len(episodes),
         "success_rate": float(np.mean([e.success for e in episodes])),
@@ -214,18 +245,53 @@ def format_report(summary: dict, task: str, seeds_from: str) -> str:
         f"{task}, {summary['episodes']} episodes from {seeds_from}: success {100 * summary['success_rate']:.0f}%, "
         f"median closest approach ({DISTANCE_KEY}) {summary['closest_approach_median']:.3f}"
     )
+    readout = all("readout_to_goal" in row for row in summary["windows"])
+    readout_columns = " read-out to goal (median) | read-out to hand (median) |" if readout else ""
     lines = [
         headline,
         "",
-        "| env steps | episodes running | cosine to the expert's motion | policy norm | expert norm | distance |",
-        "|---|---|---|---|---|---|",
+        "| env steps | episodes running | cosine to the expert's motion | policy norm | expert norm | distance |"
+        + readout_columns,
+        "|---|---|---|---|---|---|" + "---|---|" * readout,
     ]
     for row in summary["windows"]:
         lines.append(
             f"| {row['steps'][0]}-{row['steps'][1]} | {row['episodes_running']} | {row['cosine']:.2f} | "
             f"{row['policy_norm']:.2f} | {row['expert_norm']:.2f} | {row['distance']:.3f} |"
+            + (f" {row['readout_to_goal']:.3f} | {row['readout_to_hand']:.3f} |" if readout else "")
         )
     return "\n".join(lines)
+
+
+def goal_readout_estimator(checkpoint: Path) -> GoalEstimator:
+    """The goal in meters that a SkillDiffuser checkpoint's goal read-out reads from a frame's latent state.
+
+    The read-out is trained on the latents of the trained (not the EMA) encoder, so it reads those;
+    its output is the normalized `observation.environment_state`, unnormalized with the checkpoint's stats.
+    """
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    config.device = "cpu"
+    policy = get_policy_class(config.type).from_pretrained(checkpoint, config=config).eval()
+    head = getattr(getattr(policy, "model", None), "goal_readout_head", None)
+    if head is None:
+        raise ValueError(f"{checkpoint} has no goal read-out: train it with --policy.goal_readout_loss_weight > 0.")
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(checkpoint))
+    normalizer = next(step for step in preprocessor.steps if isinstance(step, NormalizerProcessorStep))
+    unnormalizer = UnnormalizerProcessorStep(
+        features={OBS_ENV_STATE: config.input_features[OBS_ENV_STATE]},
+        norm_map=config.normalization_mapping,
+        stats=normalizer.stats,
+    )
+    (image_key,) = config.image_features
+
+    @torch.no_grad()
+    def estimate(images: np.ndarray) -> np.ndarray:
+        frames = torch.from_numpy(images).permute(0, 3, 1, 2).float()[:, None] / 255  # (B, 1, 3, S, S)
+        latents = policy.model.to_latent(policy.model.encode_states({image_key: frames}))[:, 0]  # (B, hidden)
+        transition = create_transition(observation={OBS_ENV_STATE: head(latents)})
+        return unnormalizer(transition)[TransitionKey.OBSERVATION][OBS_ENV_STATE].numpy()
+
+    return estimate
 
 
 @draccus.wrap()
@@ -238,7 +304,10 @@ def main(cfg: ProbeConfig) -> None:
     act, reset = policy_actor(cfg.checkpoint, cfg.task, cfg.image_size)
     set_seed(cfg.seed)
     reset()
-    episodes = rollouts(act, cfg.task, cfg.image_size, seeds, cfg.max_steps, cfg.multisampling, cfg.supersampling)
+    estimate_goal = goal_readout_estimator(cfg.checkpoint) if cfg.goal_readout else None
+    episodes = rollouts(
+        act, cfg.task, cfg.image_size, seeds, cfg.max_steps, cfg.multisampling, cfg.supersampling, estimate_goal
+    )
     summary = summarize(episodes, cfg.windows)
     print(format_report(summary, cfg.task, seeds_from))
 

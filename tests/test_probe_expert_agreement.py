@@ -5,9 +5,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
-from tiny_setup import load_benchmark, untrained_env_policy
+from tiny_setup import IMAGE_KEY, load_benchmark, untrained_env_policy
 
 TASK = "reach-v3"
 IMAGE_SIZE = 32
@@ -104,6 +105,63 @@ def test_a_saved_checkpoint_is_probed_and_reported(probe, text_encoder, tmp_path
     report = probe.format_report(probe.summarize(episodes, [0, 2, 4]), TASK, "seeds 3+")
     assert report.startswith("reach-v3, 2 episodes from seeds 3+: success 0%")
     assert report.count("\n| 0-2 |") == 1 and report.count("\n| 2-4 |") == 1
+
+
+def test_summary_tracks_whether_the_goal_readout_stays_on_the_goal(probe):
+    goal, steps = np.array([0.1, 0.8, 0.2]), 10
+    hand = np.linspace([0.0, 0.6, 0.2], [0.1, 0.75, 0.2], steps)  # (T, 3) moving toward the goal
+    estimates = np.concatenate([np.tile(goal, (5, 1)), hand[5:]])  # on the goal, then on the hand
+    motion = np.ones((steps, 3))
+    episode = probe.Episode(0, False, np.ones(steps), motion, motion, hand=hand, goal=goal, goal_estimates=estimates)
+    first, second = probe.summarize([episode], [0, 5, 10])["windows"]
+    assert first["readout_to_goal"] == 0.0 and first["readout_to_hand"] > 0.05
+    assert second["readout_to_hand"] == 0.0 and second["readout_to_goal"] > 0.05
+    report = probe.format_report(probe.summarize([episode], [0, 5, 10]), TASK, "seeds 0+")
+    assert "read-out to goal (median) | read-out to hand (median) |" in report
+    without = probe.Episode(0, False, np.ones(steps), motion, motion, hand=hand, goal=goal)
+    assert "readout_to_goal" not in probe.summarize([without], [0, 10])["windows"][0]
+
+
+def test_rollouts_record_the_goal_estimated_from_the_frames_acted_on(probe):
+    acted_on, estimated_from = [], []
+
+    def still(images, states, goals):
+        acted_on.append(images)
+        return np.zeros((len(states), 4))
+
+    def estimate(images):
+        estimated_from.append(images)
+        return np.full((len(images), 3), float(len(estimated_from)))
+
+    episodes = probe.rollouts(still, TASK, IMAGE_SIZE, SEEDS, max_steps=3, estimate_goal=estimate)
+    for episode, goal in zip(episodes, reach_goals(SEEDS), strict=True):
+        np.testing.assert_array_equal(episode.goal_estimates[:, 0], [1.0, 2.0, 3.0])  # one estimate per step
+        np.testing.assert_allclose(episode.goal, goal)
+        assert episode.hand.shape == (3, 3)
+    assert all(np.array_equal(a, e) for a, e in zip(acted_on, estimated_from, strict=True))
+
+
+def test_the_goal_readout_estimator_unnormalizes_the_checkpoints_readout(probe, text_encoder, tmp_path):
+    low, high = 0.5, 1.5
+    policy, preprocessor, postprocessor = untrained_env_policy(
+        text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4, goal_dim=3, goal_readout=True, goal_range=(low, high)
+    )
+    policy.save_pretrained(tmp_path)
+    for processor in (preprocessor, postprocessor):
+        processor.save_pretrained(tmp_path)
+    images = np.random.default_rng(0).integers(0, 256, (2, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
+    frames = torch.from_numpy(images).permute(0, 3, 1, 2).float()[:, None] / 255
+    with torch.no_grad():
+        latents = policy.model.to_latent(policy.model.encode_states({IMAGE_KEY: frames}))  # (2, 1, hidden)
+        normalized = policy.model.goal_readout_head(latents)
+    expected = low + (normalized[:, 0].numpy() + 1) / 2 * (high - low)  # min-max [-1, 1] back to [low, high]
+    np.testing.assert_allclose(probe.goal_readout_estimator(tmp_path)(images), expected, rtol=1e-5, atol=1e-6)
+    plain, *processors = untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4)
+    plain.save_pretrained(tmp_path / "plain")
+    for processor in processors:
+        processor.save_pretrained(tmp_path / "plain")
+    with pytest.raises(ValueError, match="has no goal read-out"):
+        probe.goal_readout_estimator(tmp_path / "plain")
 
 
 def test_training_seeds_come_from_the_conversion_report(probe, tmp_path):

@@ -183,11 +183,18 @@ def populate_hub_cache(hf_home: Path, repo_id: str, checkpoint: Path) -> None:
 
 
 def untrained_env_policy(
-    text_encoder: Path, image_size: int, state_dim: int, action_dim: int, goal_dim: int | None = None
+    text_encoder: Path,
+    image_size: int,
+    state_dim: int,
+    action_dim: int,
+    goal_dim: int | None = None,
+    goal_readout: bool = False,
+    goal_range: tuple[float, float] = (-1.0, 1.0),
 ) -> tuple:
     """A tiny untrained SkillDiffuser for an env's features, with processors on [-1, 1] stats.
 
-    With `goal_dim`, it also reads `observation.environment_state` (`use_env_state`).
+    With `goal_dim`, it also reads `observation.environment_state` (`use_env_state`), or with
+    `goal_readout` only reads it out (`goal_readout_loss_weight=1`); its stats span `goal_range`.
     Returns (policy in eval mode, preprocessor, postprocessor).
     """
     torch.manual_seed(0)
@@ -204,9 +211,14 @@ def untrained_env_policy(
         text_encoder_name=str(text_encoder),
         input_features=input_features,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
-        **{**TINY_POLICY_OVERRIDES, "use_env_state": goal_dim is not None},
+        **TINY_POLICY_OVERRIDES,
+        use_env_state=goal_dim is not None and not goal_readout,
+        goal_readout_loss_weight=1.0 if goal_readout else 0.0,
     )
     stats = {key: {"min": torch.full((dim,), -1.0), "max": torch.full((dim,), 1.0)} for key, dim in dims.items()}
+    if goal_dim is not None:
+        low, high = (torch.full((goal_dim,), bound) for bound in goal_range)
+        stats[OBS_ENV_STATE] = {"min": low, "max": high}
     preprocessor, postprocessor = make_skilldiffuser_pre_post_processors(config, dataset_stats=stats)
     return SkillDiffuserPolicy(config).eval(), preprocessor, postprocessor
 
