@@ -16,6 +16,8 @@ scores it on the states its own actions lead to, which is where a closed loop fa
 With `--goal_readout=true` (a SkillDiffuser trained with `--policy.goal_readout_loss_weight`), every
 window also gives the median distance of the goal its read-out estimates from the current frame to the
 true goal and to the hand: does the policy's idea of the goal stay on the goal, or follow the hand?
+With `--expert_drives=true` the expert's actions are executed instead of the policy's (which is still
+asked at every state): agreement and read-out along the demonstrations' own paths, for comparison.
 
 The reset seeds are the benchmark's evaluation seeds (from 100000, as `bench_learning.py` evaluates) by
 default; `--training_data=ROOT` takes the seeds of that dataset's own episodes of the task instead
@@ -77,6 +79,8 @@ class ProbeConfig:
     seed: int = 0  # the policy's sampling noise
     # Also track the goal that the checkpoint's goal read-out (`goal_readout_loss_weight` > 0) sees.
     goal_readout: bool = False
+    # Execute the expert's actions instead of the policy's (the policy is still asked at every state).
+    expert_drives: bool = False
 
     def __post_init__(self):
         if self.checkpoint is None:
@@ -123,6 +127,7 @@ def rollouts(
     multisampling: bool = False,
     supersampling: int = 1,
     estimate_goal: GoalEstimator | None = None,
+    expert_drives: bool = False,
 ) -> list[Episode]:
     """One episode per seed, all stepped together (the actor sees the whole batch at every step).
 
@@ -148,7 +153,8 @@ def rollouts(
             actions = act(images, states, goals)
             for i in np.flatnonzero(alive):
                 expert_action = np.clip(expert.get_action(raw[i]), -1.0, 1.0)
-                raw[i], _, _, _, info = envs[i].step(actions[i].astype(np.float32))
+                executed = expert_action if expert_drives else actions[i]
+                raw[i], _, _, _, info = envs[i].step(executed.astype(np.float32))
                 records[i].append(
                     (
                         float(info[DISTANCE_KEY]), actions[i, HAND_MOTION], expert_action[HAND_MOTION],
@@ -240,9 +246,11 @@ def policy_actor(checkpoint: Path, task: str, image_size: int) -> tuple[Actor, C
     return act, policy.reset
 
 
-def format_report(summary: dict, task: str, seeds_from: str) -> str:
+def format_report(summary: dict, task: str, seeds_from: str, expert_drives: bool = False) -> str:
+    driver = ", the expert's actions executed" if expert_drives else ""
     headline = (
-        f"{task}, {summary['episodes']} episodes from {seeds_from}: success {100 * summary['success_rate']:.0f}%, "
+        f"{task}, {summary['episodes']} episodes from {seeds_from}{driver}: "
+        f"success {100 * summary['success_rate']:.0f}%, "
         f"median closest approach ({DISTANCE_KEY}) {summary['closest_approach_median']:.3f}"
     )
     readout = all("readout_to_goal" in row for row in summary["windows"])
@@ -306,10 +314,11 @@ def main(cfg: ProbeConfig) -> None:
     reset()
     estimate_goal = goal_readout_estimator(cfg.checkpoint) if cfg.goal_readout else None
     episodes = rollouts(
-        act, cfg.task, cfg.image_size, seeds, cfg.max_steps, cfg.multisampling, cfg.supersampling, estimate_goal
+        act, cfg.task, cfg.image_size, seeds, cfg.max_steps, cfg.multisampling, cfg.supersampling, estimate_goal,
+        cfg.expert_drives,
     )
     summary = summarize(episodes, cfg.windows)
-    print(format_report(summary, cfg.task, seeds_from))
+    print(format_report(summary, cfg.task, seeds_from, cfg.expert_drives))
 
 
 if __name__ == "__main__":

@@ -49,6 +49,16 @@ def test_the_expert_itself_agrees_and_succeeds(probe):
     assert all(len(e.distances) < 150 for e in episodes)  # episodes end at success
 
 
+def test_with_the_expert_driving_a_still_policy_is_asked_but_not_executed(probe):
+    still = lambda images, states, goals: np.zeros((len(states), 4))  # noqa: E731
+    episodes = probe.rollouts(still, TASK, IMAGE_SIZE, SEEDS, max_steps=150, expert_drives=True)
+    summary = probe.summarize(episodes, [0, 150])
+    assert summary["success_rate"] == 1.0  # the expert solved every episode
+    assert summary["windows"][0]["policy_norm"] == 0.0 and summary["windows"][0]["cosine"] == 0.0
+    report = probe.format_report(summary, TASK, "seeds 3+", expert_drives=True)
+    assert report.startswith("reach-v3, 2 episodes from seeds 3+, the expert's actions executed: success 100%")
+
+
 def test_a_still_policy_does_not_agree(probe):
     still = lambda images, states, goals: np.zeros((len(states), 4))  # noqa: E731
     episodes = probe.rollouts(still, TASK, IMAGE_SIZE, SEEDS, max_steps=10)
