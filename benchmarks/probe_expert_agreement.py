@@ -52,6 +52,7 @@ from lerobot_skilldiffuser.envs.mt10_tasks import MAX_EPISODE_STEPS, instruction
 
 EVAL_SEED = 100_000  # bench_learning.py's first evaluation seed (lerobot-eval --seed)
 HAND_MOTION = slice(0, 3)  # the xyz part of a Meta-World action; the 4th is the gripper
+HAND_POSITION = slice(0, 3)  # the hand's xyz in `agent_pos`; the 4th is the gripper's opening
 DISTANCE_KEY = "obj_to_target"  # metaworld's step info: the task's distance to its goal (reach: hand to goal)
 TASK_KEY = "task"  # the instruction's key in a policy batch, as lerobot-eval passes it
 OBSERVED = ("image", "agent_pos", "goal")  # what an actor is given of each env's `observe` at every step
@@ -158,7 +159,7 @@ def rollouts(
                 records[i].append(
                     (
                         float(info[DISTANCE_KEY]), actions[i, HAND_MOTION], expert_action[HAND_MOTION],
-                        states[i, HAND_MOTION], estimates[i],
+                        states[i, HAND_POSITION], estimates[i],
                     )
                 )
                 frames[i] = observe(envs[i], raw[i])
