@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
-from tiny_setup import IMAGE_KEY, load_benchmark, untrained_env_policy
+from tiny_setup import IMAGE_KEY, load_benchmark, save_checkpoint, untrained_env_policy
 
 TASK = "reach-v3"
 IMAGE_SIZE = 32
@@ -103,10 +103,7 @@ def test_rollouts_render_as_the_policy_was_trained(probe):
 
 
 def test_a_saved_checkpoint_is_probed_and_reported(probe, text_encoder, tmp_path):
-    policy, preprocessor, postprocessor = untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4)
-    policy.save_pretrained(tmp_path)
-    for processor in (preprocessor, postprocessor):
-        processor.save_pretrained(tmp_path)
+    save_checkpoint(tmp_path, *untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4))
     act, reset = probe.policy_actor(tmp_path, TASK, IMAGE_SIZE)
     reset()
     episodes = probe.rollouts(act, TASK, IMAGE_SIZE, SEEDS, max_steps=4)
@@ -156,9 +153,7 @@ def test_the_goal_readout_estimator_unnormalizes_the_checkpoints_readout(probe, 
     policy, preprocessor, postprocessor = untrained_env_policy(
         text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4, goal_dim=3, goal_readout=True, goal_range=(low, high)
     )
-    policy.save_pretrained(tmp_path)
-    for processor in (preprocessor, postprocessor):
-        processor.save_pretrained(tmp_path)
+    save_checkpoint(tmp_path, policy, preprocessor, postprocessor)
     images = np.random.default_rng(0).integers(0, 256, (2, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
     frames = torch.from_numpy(images).permute(0, 3, 1, 2).float()[:, None] / 255
     with torch.no_grad():
@@ -166,12 +161,10 @@ def test_the_goal_readout_estimator_unnormalizes_the_checkpoints_readout(probe, 
         normalized = policy.model.goal_readout_head(latents)
     expected = low + (normalized[:, 0].numpy() + 1) / 2 * (high - low)  # min-max [-1, 1] back to [low, high]
     np.testing.assert_allclose(probe.goal_readout_estimator(tmp_path)(images), expected, rtol=1e-5, atol=1e-6)
-    plain, *processors = untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4)
-    plain.save_pretrained(tmp_path / "plain")
-    for processor in processors:
-        processor.save_pretrained(tmp_path / "plain")
+    plain = untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4)
+    plain_path = save_checkpoint(tmp_path / "plain", *plain)
     with pytest.raises(ValueError, match="has no goal read-out"):
-        probe.goal_readout_estimator(tmp_path / "plain")
+        probe.goal_readout_estimator(plain_path)
 
 
 def test_training_seeds_come_from_the_conversion_report(probe, tmp_path):

@@ -38,7 +38,16 @@ from lerobot_skilldiffuser.skill_statistics import (
     tokenize,
     top_words,
 )
-from tiny_setup import ACTION_DIM, IMAGE_KEY, IMAGE_SHAPE, STATE_DIM, TASKS, make_tiny_dataset, tiny_config
+from tiny_setup import (
+    ACTION_DIM,
+    IMAGE_KEY,
+    IMAGE_SHAPE,
+    STATE_DIM,
+    TASKS,
+    make_tiny_dataset,
+    save_checkpoint,
+    tiny_config,
+)
 
 REPO_ID = "local/tiny"
 EPISODES = 4
@@ -125,10 +134,9 @@ def checkpoint(tmp_path_factory, text_encoder) -> dict[str, Path]:
             "task": [TASKS[i % len(TASKS)] for i in range(batch_size)],
         }
     )
-    path = root / "checkpoint"
-    policy.save_pretrained(path)
-    for processor in make_skilldiffuser_pre_post_processors(config, dataset_stats=stats):
-        processor.save_pretrained(path)
+    path = save_checkpoint(
+        root / "checkpoint", policy, *make_skilldiffuser_pre_post_processors(config, dataset_stats=stats)
+    )
     return {"dataset": dataset_root, "checkpoint": path, "root": root}
 
 

@@ -223,6 +223,14 @@ def untrained_env_policy(
     return SkillDiffuserPolicy(config).eval(), preprocessor, postprocessor
 
 
+def save_checkpoint(path: Path, policy, *processors) -> Path:
+    """A policy and its processors saved as lerobot-train saves a `pretrained_model` directory."""
+    policy.save_pretrained(path)
+    for processor in processors:
+        processor.save_pretrained(path)
+    return path
+
+
 def load_benchmark(name: str) -> ModuleType:
     """A script of benchmarks/ (not a package) imported as a module, for its functions."""
     spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
