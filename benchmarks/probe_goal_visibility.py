@@ -9,9 +9,15 @@ a linear read-out to regress the goal position from the frame, and prints, on he
 often the regressed goal lies within reach-v3's success radius of the true one, against always
 answering the mean goal. An encoder that cannot beat the mean goal here cannot steer reach from
 these frames either. With `--checkpoint`, the goal is read linearly out of a trained policy's latent
-states instead: does the policy's own latent carry the goal? With `--marker_position=true`, out of
-the exact place where the goal falls in the frame (projected through the camera, no pixels): the
-best any reading of the marker can do, since one camera does not fix the depth along its ray.
+states instead: does the policy's own latent carry the goal? With `--own_readout=true` as well, by
+the checkpoint's own goal read-out (`goal_readout_loss_weight` > 0), fitted in training on the
+demos' frames and not on these resets: does the policy read the goal where a fitted read-out can?
+With `--fit_data=DATASET` instead, the ridge is fitted on the reach frames of a converted training
+set (`skilldiffuser-convert mt10 --goal_state=true`), optionally only on those of `--fit_frames=[a,b]`
+of each episode: can the demos themselves teach where a new goal is, and from which frames?
+With `--marker_position=true`, out of the exact place where the goal falls in the frame (projected
+through the camera, no pixels): the best any reading of the marker can do, since one camera does
+not fix the depth along its ray.
 
 The second frame, after one zero action, and not the first: metaworld's reset moves the goal
 marker without recomputing the scene's kinematics, so the frame rendered right after a reset shows
@@ -29,6 +35,8 @@ import mujoco
 import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import OBS_ENV_STATE
 from torch import Tensor, nn
 
 from lerobot_skilldiffuser.configuration_skilldiffuser import LOREL_CONV_BACKBONE, SkillDiffuserConfig
@@ -39,6 +47,7 @@ from lerobot_skilldiffuser.vision import LorelConvEncoder, ResNetEncoder
 TASK = "reach-v3"
 SUCCESS_RADIUS_M = 0.05  # reach-v3 succeeds within 5 cm of the goal
 FIRST_SEED = 10_000  # reset seeds, away from the benchmark's collection and evaluation seeds
+ENCODE_BATCH = 2048  # frames encoded at once, so a training set's frames need not pass the encoder in one go
 
 
 @dataclass
@@ -69,9 +78,24 @@ class ProbeConfig:
     # training a fresh encoder (ridge regression with this weight).
     checkpoint: Path | None = None
     ridge: float = 1e-2
+    # With `checkpoint`: the checkpoint's own goal read-out instead of the ridge regression.
+    own_readout: bool = False
+    # With `checkpoint`: fit the ridge on the reach frames of this converted dataset (its recorded
+    # goals) instead of on resets; the held-out resets are the same.
+    fit_data: Path | None = None
+    # With `fit_data`: only the frames whose index in their episode is within [first, last].
+    fit_frames: list[int] | None = None
     # Read the goal out of its exact image position instead (k-nearest-neighbour regression).
     marker_position: bool = False
     neighbours: int = 10
+
+    def __post_init__(self):
+        if (self.own_readout or self.fit_data is not None) and self.checkpoint is None:
+            raise ValueError("--own_readout and --fit_data read a checkpoint's latents: pass --checkpoint=...")
+        if self.own_readout and self.fit_data is not None:
+            raise ValueError("--own_readout fits nothing: pass --own_readout=true or --fit_data=..., not both")
+        if self.fit_frames is not None and (self.fit_data is None or len(self.fit_frames) != 2):
+            raise ValueError(f"--fit_frames takes [first, last] with --fit_data. Got {self.fit_frames}")
 
 
 def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -83,6 +107,7 @@ def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
         raw_observation, *_ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
         frames.append(observe(env, raw_observation).image)
         goals.append(raw_observation[GOAL_SLICE].copy())
+    env.close()
     frames = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255
     return frames, torch.from_numpy(np.stack(goals)).float()
 
@@ -122,19 +147,66 @@ def fresh_encoder_predictions(cfg: ProbeConfig, frames: Tensor, targets: Tensor,
     return predictions, summary
 
 
-def policy_latent_predictions(cfg: ProbeConfig, frames: Tensor, targets: Tensor, split: int) -> tuple[Tensor, str]:
-    """Ridge regression of the z-scored goals (N, 3) on a trained policy's latent states (N, D)."""
+def demo_frames(cfg: ProbeConfig) -> tuple[Tensor, Tensor]:
+    """Frames (N, 3, S, S) in [0, 1] and recorded goals (N, 3) of the reach episodes of `cfg.fit_data`."""
+    report_path = cfg.fit_data / "conversion_report.json"
+    if not report_path.exists():
+        raise FileNotFoundError(f"{report_path} not found: --fit_data takes a `skilldiffuser-convert mt10` root.")
+    instruction = json.loads(report_path.read_text())["instructions"].get(TASK)
+    dataset = LeRobotDataset("local/fit_data", root=cfg.fit_data)
+    if instruction not in dataset.meta.tasks.index or OBS_ENV_STATE not in dataset.features:
+        raise ValueError(f"{cfg.fit_data} holds no {TASK} episode with its goal: convert with --goal_state=true.")
+    columns = dataset.hf_dataset.select_columns(["task_index", "frame_index"]).with_format("torch")[:]
+    keep = columns["task_index"] == int(dataset.meta.tasks.loc[instruction, "task_index"])
+    if cfg.fit_frames is not None:
+        first, last = cfg.fit_frames
+        keep &= (columns["frame_index"] >= first) & (columns["frame_index"] <= last)
+    rows = dataset.hf_dataset.select(torch.nonzero(keep)[:, 0].tolist())[:]
+    (image_key,) = dataset.meta.camera_keys
+    return torch.stack(rows[image_key]), torch.stack(rows[OBS_ENV_STATE]).float()
+
+
+def policy_latent_predictions(cfg: ProbeConfig, frames: Tensor, goals: Tensor, split: int) -> tuple[Tensor, str]:
+    """Ridge regression of the goals (N, 3), z-scored as the first `split` are, on a policy's latent states (N, D).
+
+    Fitted on the first `split` frames, or with `cfg.fit_data` on that dataset's reach frames and goals;
+    predicts the frames from `split` on.
+    """
     from bench_learning import load_policy  # the benchmark's loader, next to this script
 
     policy, _, _ = load_policy(cfg.checkpoint, "cpu")
     (image_key,) = policy.config.image_features
-    with torch.no_grad():
-        states = policy.model.encode_states({image_key: frames[:, None]})[:, 0]  # (N, hidden)
-        latents = policy.model.to_latent(states).double()
-    features = torch.cat([latents, torch.ones(len(latents), 1, dtype=latents.dtype)], dim=1)  # (N, D + 1)
-    gram = features[:split].T @ features[:split] + cfg.ridge * torch.eye(features.shape[1], dtype=features.dtype)
-    weights = torch.linalg.solve(gram, features[:split].T @ targets[:split].double())  # (D + 1, 3)
-    return (features[split:] @ weights).float(), f"linear read-out of {cfg.checkpoint}'s latent states"
+
+    @torch.no_grad()
+    def features(images: Tensor) -> Tensor:  # (N, 3, S, S) -> (N, D + 1): the latent state and a bias
+        latents = torch.cat([
+            policy.model.to_latent(policy.model.encode_states({image_key: chunk[:, None]}))[:, 0]
+            for chunk in images.split(ENCODE_BATCH)
+        ]).double()
+        return torch.cat([latents, torch.ones(len(latents), 1, dtype=latents.dtype)], dim=1)
+
+    mean, std = goals[:split].mean(0), goals[:split].std(0)
+    if cfg.fit_data is None:
+        fit_features, fit_goals, fitted_on = features(frames[:split]), goals[:split], f"{split} resets"
+    else:
+        fit_frames, fit_goals = demo_frames(cfg)
+        fit_features = features(fit_frames)
+        fitted_on = f"{len(fit_frames)} {TASK} frames of {cfg.fit_data} (frames {cfg.fit_frames or 'all'})"
+    gram = fit_features.T @ fit_features + cfg.ridge * torch.eye(fit_features.shape[1], dtype=torch.float64)
+    weights = torch.linalg.solve(gram, fit_features.T @ ((fit_goals - mean) / std).double())  # (D + 1, 3)
+    summary = f"linear read-out of {cfg.checkpoint}'s latent states, fitted on {fitted_on}"
+    return (features(frames[split:]) @ weights).float(), summary
+
+
+def own_readout_predictions(cfg: ProbeConfig, frames: Tensor, goals: Tensor, split: int) -> tuple[Tensor, str]:
+    """The checkpoint's own goal read-out on the held-out frames, z-scored as the goals (N, 3) are."""
+    from probe_expert_agreement import goal_readout_estimator  # the agreement probe's, next to this script
+
+    estimate = goal_readout_estimator(cfg.checkpoint)
+    images = (frames[split:] * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()  # (M, S, S, 3)
+    estimated = torch.from_numpy(estimate(images)).float()  # (M, 3), meters
+    mean, std = goals[:split].mean(0), goals[:split].std(0)
+    return (estimated - mean) / std, f"{cfg.checkpoint}'s own goal read-out (nothing fitted on these resets)"
 
 
 def goal_image_positions(goals: Tensor, image_size: int) -> Tensor:
@@ -173,9 +245,12 @@ def main(cfg: ProbeConfig) -> None:
     targets = (goals - mean) / std
     if cfg.marker_position:
         predictions, summary = marker_position_predictions(cfg, goals, targets, split)
+    elif cfg.own_readout:
+        predictions, summary = own_readout_predictions(cfg, frames, goals, split)
+    elif cfg.checkpoint is not None:
+        predictions, summary = policy_latent_predictions(cfg, frames, goals, split)
     else:
-        probe = fresh_encoder_predictions if cfg.checkpoint is None else policy_latent_predictions
-        predictions, summary = probe(cfg, frames, targets, split)
+        predictions, summary = fresh_encoder_predictions(cfg, frames, targets, split)
     errors = {
         "read-out": (predictions * std + mean - goals[split:]).norm(dim=1),
         "mean goal": (mean - goals[split:]).norm(dim=1),

@@ -1,11 +1,18 @@
-"""benchmarks/probe_goal_visibility.py's geometric read-out: where a goal falls in the benchmark camera's frame."""
+"""benchmarks/probe_goal_visibility.py: where a goal falls in the benchmark camera's frame, a checkpoint's read-out."""
+
+import json
+from pathlib import Path
 
 import pytest
 import torch
 
-from tiny_setup import load_benchmark
+from dataset_conversion.cli import main as convert
+from dataset_conversion.output import REPORT_FILE
+from lerobot_skilldiffuser.envs.mt10_rendering import make_env, reset_env
+from tiny_setup import BENCHMARKS, load_benchmark, save_checkpoint, untrained_env_policy
 
 IMAGE_SIZE = 16
+UNUSED_CHECKPOINT = Path("no_checkpoint")  # demo_frames reads only the dataset
 REACH_GOAL_BOX = (torch.tensor([-0.1, 0.8, 0.05]), torch.tensor([0.1, 0.9, 0.3]))  # metaworld's reach-v3 goal range
 
 
@@ -39,3 +46,92 @@ def test_the_image_position_places_goals_better_than_the_mean_but_not_exactly(pr
     baseline = (mean - goals[split:]).norm(dim=1)
     assert error.median() < baseline.median() / 2
     assert error.median() > 0.005  # the depth along the camera's ray stays unknown
+
+
+def test_the_checkpoints_own_readout_comes_back_in_meters_through_the_goals_z_scores(
+    probe, text_encoder, tmp_path, monkeypatch
+):
+    monkeypatch.syspath_prepend(str(BENCHMARKS))  # the probe imports the agreement probe next to it
+    checkpoint = save_checkpoint(
+        tmp_path,
+        *untrained_env_policy(
+            text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4, goal_dim=3, goal_readout=True, goal_range=(0.5, 1.5)
+        ),
+    )
+    torch.manual_seed(0)
+    frames = torch.randint(0, 256, (5, 3, IMAGE_SIZE, IMAGE_SIZE)).float() / 255
+    goals = torch.rand(5, 3)
+    split = 3
+    cfg = probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=checkpoint, own_readout=True)
+    predictions, _ = probe.own_readout_predictions(cfg, frames, goals, split)
+    assert predictions.shape == (2, 3)
+    images = (frames[split:] * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    estimated = torch.from_numpy(load_benchmark("probe_expert_agreement").goal_readout_estimator(checkpoint)(images))
+    mean, std = goals[:split].mean(0), goals[:split].std(0)
+    torch.testing.assert_close(predictions * std + mean, estimated.float())
+
+
+@pytest.fixture(scope="module")
+def reach_demos(tmp_path_factory):
+    """Two scripted-expert reach episodes, converted with their goals recorded."""
+    root = tmp_path_factory.mktemp("reach_demos") / "data"
+    args = ["mt10", "--repo_id=test/reach", f"--root={root}", "--tasks=reach-v3", "--episodes_per_task=2"]
+    assert convert([*args, f"--image_size={IMAGE_SIZE}", "--workers=1", "--seed=3", "--goal_state=true"]) == 0
+    return root
+
+
+def test_demo_frames_are_the_reach_frames_within_the_window_with_their_episodes_goals(probe, reach_demos):
+    cfg = probe.ProbeConfig(
+        image_size=IMAGE_SIZE, checkpoint=UNUSED_CHECKPOINT, fit_data=reach_demos, fit_frames=[1, 3]
+    )
+    frames, goals = probe.demo_frames(cfg)
+    assert frames.shape == (6, 3, IMAGE_SIZE, IMAGE_SIZE)  # frames 1, 2 and 3 of each of the 2 episodes
+    assert 0 <= frames.min() and frames.max() <= 1
+    expected = []
+    for episode in json.loads((reach_demos / REPORT_FILE).read_text())["episodes"]:
+        env = make_env(probe.TASK, IMAGE_SIZE)
+        reset_env(env, episode["seed"])
+        expected += [torch.from_numpy(env._target_pos.copy()).float()] * 3
+        env.close()
+    torch.testing.assert_close(goals, torch.stack(expected))
+    all_frames, _ = probe.demo_frames(
+        probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=UNUSED_CHECKPOINT, fit_data=reach_demos)
+    )
+    assert len(all_frames) > len(frames)
+
+
+def test_a_readout_fitted_on_the_demos_predicts_every_held_out_reset(
+    probe, reach_demos, text_encoder, tmp_path, monkeypatch
+):
+    monkeypatch.syspath_prepend(str(BENCHMARKS))  # the probe imports the benchmark's loader next to it
+    policy = untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4, goal_dim=3, goal_readout=True)
+    checkpoint = save_checkpoint(tmp_path, *policy)
+    frames = torch.rand(5, 3, IMAGE_SIZE, IMAGE_SIZE)
+    goals = torch.rand(5, 3)
+    cfg = probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=checkpoint, fit_data=reach_demos)
+    predictions, summary = probe.policy_latent_predictions(cfg, frames, goals, split=3)
+    assert predictions.shape == (2, 3) and predictions.isfinite().all()
+    assert "reach-v3 frames of" in summary
+
+
+def test_a_dataset_without_goals_is_refused(probe, tmp_path):
+    root = tmp_path / "no_goal"
+    args = ["mt10", "--repo_id=test/reach", f"--root={root}", "--tasks=reach-v3", "--episodes_per_task=1"]
+    assert convert([*args, f"--image_size={IMAGE_SIZE}", "--workers=1", "--seed=3"]) == 0
+    with pytest.raises(ValueError, match="convert with --goal_state=true"):
+        probe.demo_frames(probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=UNUSED_CHECKPOINT, fit_data=root))
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"own_readout": True}, "pass --checkpoint"),
+        ({"fit_data": "data"}, "pass --checkpoint"),
+        ({"checkpoint": "ckpt", "own_readout": True, "fit_data": "data"}, "not both"),
+        ({"checkpoint": "ckpt", "fit_frames": [1, 5]}, "with --fit_data"),
+        ({"checkpoint": "ckpt", "fit_data": "data", "fit_frames": [1]}, r"\[first, last\]"),
+    ],
+)
+def test_bad_settings_are_refused(probe, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        probe.ProbeConfig(**overrides)
