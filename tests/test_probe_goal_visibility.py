@@ -106,12 +106,22 @@ def test_a_readout_fitted_on_the_demos_predicts_every_held_out_reset(
     monkeypatch.syspath_prepend(str(BENCHMARKS))  # the probe imports the benchmark's loader next to it
     policy = untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4, goal_dim=3, goal_readout=True)
     checkpoint = save_checkpoint(tmp_path, *policy)
+    torch.manual_seed(0)
     frames = torch.rand(5, 3, IMAGE_SIZE, IMAGE_SIZE)
+    other_fit_frames = frames.clone()
+    other_fit_frames[:3] = torch.rand(3, 3, IMAGE_SIZE, IMAGE_SIZE)  # the resets a plain read-out fits on
     goals = torch.rand(5, 3)
-    cfg = probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=checkpoint, fit_data=reach_demos)
-    predictions, summary = probe.policy_latent_predictions(cfg, frames, goals, split=3)
+    on_demos = probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=checkpoint, fit_data=reach_demos)
+    predictions, summary = probe.policy_latent_predictions(on_demos, frames, goals, split=3)
     assert predictions.shape == (2, 3) and predictions.isfinite().all()
     assert "reach-v3 frames of" in summary
+    # Fitted on the demos, the read-out does not see the first `split` resets; fitted on them, it does.
+    again, _ = probe.policy_latent_predictions(on_demos, other_fit_frames, goals, split=3)
+    torch.testing.assert_close(again, predictions)
+    on_resets = probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=checkpoint)
+    plain, _ = probe.policy_latent_predictions(on_resets, frames, goals, split=3)
+    plain_other, _ = probe.policy_latent_predictions(on_resets, other_fit_frames, goals, split=3)
+    assert not torch.allclose(plain, plain_other)
 
 
 def test_a_dataset_without_goals_is_refused(probe, tmp_path):
