@@ -565,6 +565,131 @@ def test_goal_readout_reads_the_environment_state_out_of_each_latent_and_trains_
         policy.forward(batch)
 
 
+def plan_with_estimate_policy(text_encoder, **overrides) -> SkillDiffuserPolicy:
+    torch.manual_seed(0)
+    settings = {"use_env_state": True, "goal_readout_loss_weight": 1.0, "plan_with_goal_estimate": True}
+    return SkillDiffuserPolicy(goal_config(text_encoder, **{**settings, **overrides}))
+
+
+def test_goal_estimate_is_fitted_on_the_detached_current_frames_early_in_their_episode(text_encoder):
+    policy = plan_with_estimate_policy(text_encoder, goal_estimate_max_time=0.05)
+    config, model = policy.config, policy.model
+    batch = training_batch(config)
+    batch[OBS_ENV_STATE] = torch.randn(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)
+    batch["timestamp"] = torch.tensor([0.0, 0.05, 0.1, 1.0])[:BATCH]
+    head_inputs = []
+    model.goal_estimate_head.register_forward_pre_hook(lambda module, args: head_inputs.append(args[0]))
+    policy.eval()
+    _, info = policy.forward(batch)
+    (latents,) = head_inputs
+    assert latents.shape == (BATCH, config.hidden_dim) and not latents.requires_grad  # detached current frames
+    early = batch["timestamp"] <= 0.05
+    current_goal = batch[OBS_ENV_STATE][:, config.n_obs_steps - 1]
+    expected = F.mse_loss(model.goal_estimate_head(latents)[early], current_goal[early])
+    assert info["goal_estimate_loss"] == pytest.approx(float(expected), rel=1e-5)
+    model.zero_grad()
+    model.goal_estimate_head(latents).sum().backward()
+    assert all(p.grad is None for p in model.observation_encoder.parameters())  # it does not shape the encoder
+    assert model.goal_estimate_head.weight.grad.abs().sum() > 0
+    estimate_params = {id(p) for p in model.goal_estimate_head.parameters()}
+    assert estimate_params <= {id(p) for p in policy.get_optim_params()[1]["params"]}
+    batch["timestamp"] = torch.full((BATCH,), 0.5)  # every chunk late in its episode: nothing to fit
+    assert policy.forward(batch)[1]["goal_estimate_loss"] == 0.0
+    del batch["timestamp"]
+    with pytest.raises(ValueError, match="timestamp"):
+        policy.forward(batch)
+
+
+def test_the_preprocessor_keeps_the_timestamp_the_goal_estimate_masks_on(text_encoder):
+    policy = plan_with_estimate_policy(text_encoder, goal_estimate_max_time=0.05)
+    stats = {
+        key: {"min": torch.full((dim,), -1.0), "max": torch.full((dim,), 1.0)}
+        for key, dim in (("observation.state", STATE_DIM), ("action", ACTION_DIM), (OBS_ENV_STATE, GOAL_DIM))
+    }
+    preprocessor, _ = make_skilldiffuser_pre_post_processors(policy.config, dataset_stats=stats)
+    batch = training_batch(policy.config)
+    batch[OBS_ENV_STATE] = torch.rand(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)
+    batch["timestamp"] = torch.zeros(BATCH)  # as lerobot's DataLoader gives it: the chunk's current frame
+    processed = preprocessor(batch)
+    assert torch.equal(processed["timestamp"], batch["timestamp"])
+    assert policy.forward(processed)[1]["goal_estimate_loss"] > 0
+
+
+def test_goal_readout_reads_the_frames_alone_not_the_embedded_goal(text_encoder):
+    policy = plan_with_estimate_policy(text_encoder)
+    batch = training_batch(policy.config)
+    batch[OBS_ENV_STATE] = torch.randn(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)
+    batch["timestamp"] = torch.zeros(BATCH)
+    head_inputs = []
+    policy.model.goal_readout_head.register_forward_pre_hook(lambda module, args: head_inputs.append(args[0]))
+    policy.eval()
+    policy.forward(batch)
+    batch[OBS_ENV_STATE] = batch[OBS_ENV_STATE] + 5.0
+    policy.forward(batch)
+    assert torch.equal(*head_inputs)  # the embedded goal moved, what the read-out reads did not
+
+
+def test_goal_input_noise_moves_the_embedded_goal_by_one_offset_per_chunk(text_encoder):
+    policy = plan_with_estimate_policy(text_encoder, goal_input_noise=0.3)
+    batch = training_batch(policy.config)
+    batch[OBS_ENV_STATE] = torch.randn(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)
+    batch["timestamp"] = torch.zeros(BATCH)
+    embedded = []
+    policy.model.observation_encoder.env_state_embedding.register_forward_pre_hook(
+        lambda module, args: embedded.append(args[0])
+    )
+    recorded = batch[OBS_ENV_STATE].clone()
+    policy.eval()
+    policy.forward(batch)
+    offset = embedded[0] - recorded  # (B, T, env_dim)
+    assert torch.equal(batch[OBS_ENV_STATE], recorded)  # the batch itself is not touched
+    assert offset.abs().min() > 0
+    assert torch.allclose(offset, offset[:, :1].expand_as(offset))  # the same offset along the chunk
+    assert 0.1 < offset[:, 0].std() < 0.9
+
+
+def test_planning_with_the_goal_estimate_latches_it_at_the_first_step_and_ignores_the_envs_goal(text_encoder):
+    policy = plan_with_estimate_policy(text_encoder).eval()
+    first, later = rollout_batch(), rollout_batch()
+    assert OBS_ENV_STATE in policy.config.observation_keys
+    policy.select_action(first)  # the env observes no goal
+    latched = policy.goal_estimate.clone()
+    assert latched.shape == (BATCH, GOAL_DIM)
+    assert torch.allclose(latched, policy.model.estimate_goal({key: first[key] for key in policy._observed_keys}))
+    for _ in range(policy.config.replan_every):  # past a replan
+        policy.select_action({**later, OBS_ENV_STATE: torch.full((BATCH, GOAL_DIM), 9.0)})
+    assert torch.equal(policy.goal_estimate, latched)
+    assert all(torch.equal(goal, latched) for goal in policy._queues[OBS_ENV_STATE])
+    policy.reset()
+    assert policy.goal_estimate is None
+    policy.select_action(later)
+    assert not torch.allclose(policy.goal_estimate, latched)  # a new episode, a new estimate
+    # Stateless: the plan from a batch uses the estimate of that batch's frames.
+    noise = torch.randn(BATCH, policy.config.horizon, policy.config.hidden_dim)
+    policy.reset()
+    from_batch = policy.predict_action_chunk(first, noise)
+    estimated = {**first, OBS_ENV_STATE: latched}
+    config = copy.deepcopy(policy.config)
+    config.plan_with_goal_estimate = False
+    without_estimate = SkillDiffuserPolicy(config)
+    assert not without_estimate.load_state_dict(policy.state_dict(), strict=False).missing_keys  # less its head
+    assert torch.allclose(from_batch, without_estimate.eval().predict_action_chunk(estimated, noise), atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"goal_estimate_max_time": -0.1}, "goal_estimate_max_time"),
+        ({"plan_with_goal_estimate": True}, "plan_with_goal_estimate"),
+        ({"goal_input_noise": 0.1}, "goal_input_noise"),
+        ({"use_env_state": True, "goal_input_noise": -0.1}, "goal_input_noise"),
+    ],
+)
+def test_goal_estimate_settings_that_do_not_fit_are_a_clear_config_error(text_encoder, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        goal_config(text_encoder, **overrides)
+
+
 def test_goal_readout_without_the_feature_or_below_zero_is_a_clear_config_error(text_encoder):
     with pytest.raises(ValueError, match="goal_readout_loss_weight.*--goal_state=true"):
         tiny_config(text_encoder, goal_readout_loss_weight=0.5).validate_features()
