@@ -275,8 +275,8 @@ def format_report(summary: dict, task: str, seeds_from: str, expert_drives: bool
 def goal_readout_estimator(checkpoint: Path) -> GoalEstimator:
     """The goal in meters that a SkillDiffuser checkpoint's goal read-out reads from a frame's latent state.
 
-    The policy's own `estimate_goal` (what `plan_with_goal_estimate` plans towards); its output is the
-    normalized `observation.environment_state`, unnormalized with the checkpoint's stats.
+    The read-out is trained on the latents of the trained (not the EMA) encoder, so it reads those;
+    its output is the normalized `observation.environment_state`, unnormalized with the checkpoint's stats.
     """
     config = PreTrainedConfig.from_pretrained(checkpoint)
     config.device = "cpu"
@@ -295,8 +295,9 @@ def goal_readout_estimator(checkpoint: Path) -> GoalEstimator:
 
     @torch.no_grad()
     def estimate(images: np.ndarray) -> np.ndarray:
-        frames = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255  # (B, 3, S, S)
-        transition = create_transition(observation={OBS_ENV_STATE: policy.model.estimate_goal({image_key: frames})})
+        frames = torch.from_numpy(images).permute(0, 3, 1, 2).float()[:, None] / 255  # (B, 1, 3, S, S)
+        latents = policy.model.to_latent(policy.model.encode_states({image_key: frames}))[:, 0]  # (B, hidden)
+        transition = create_transition(observation={OBS_ENV_STATE: head(latents)})
         return unnormalizer(transition)[TransitionKey.OBSERVATION][OBS_ENV_STATE].numpy()
 
     return estimate

@@ -137,25 +137,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
             task's goal, which the frames show only as a marker of a pixel or less; the loss asks
             the encoder to put it into the latents the planner plans over. Training only: the
             policy does not read the feature (unless `use_env_state`), so its envs need not
-            observe it. The read-out reads the latents of the frames alone: with `use_env_state`,
-            without the embedding of the environment state itself.
-        plan_with_goal_estimate: Plan from the goal the policy estimates from the frames, not from
-            the env's (needs `use_env_state`, and `observation.environment_state` in the data): a
-            linear goal-estimate head is fitted on the detached latents of the current frames of
-            the chunks that start at most `goal_estimate_max_time` seconds into their episode (the
-            batch's `timestamp`; later in a demo the hand has reached the goal and gives it away).
-            Detached, so that it reads what the encoder learned for its other losses (e.g. the goal
-            read-out) without reshaping it: trained with the encoder, such a head fitted the few
-            early frames of the demos and read new scenes no better than the mean goal. At the first
-            step after `reset()` its estimate from the current frame is latched and stands in for
-            `observation.environment_state` until the next reset, so the envs need not observe the
-            goal. Training still embeds the recorded goal (see `goal_input_noise`).
-        goal_estimate_max_time: See `plan_with_goal_estimate`; at MT10's 80 fps the default is
-            frames 0-5.
-        goal_input_noise: Standard deviation (in the normalized units of the environment state) of a
-            Gaussian offset added in training to the embedded `observation.environment_state`, drawn
-            once per chunk, so that the planner learns to work from a goal known only roughly, as the
-            estimate of `plan_with_goal_estimate` is. 0: the recorded goal as it is.
+            observe it.
         plan_quality_every / plan_quality_batch_size: Every this many training steps (0: never),
             sample plans for the first chunks of the batch and log the plan quality, the first
             action's plan quality and the skill-task mutual information (see `diagnostics`). Keep it
@@ -245,9 +227,6 @@ class SkillDiffuserConfig(PreTrainedConfig):
     diffusion_loss_weight: float = 0.005
     behavior_cloning_loss_weight: float = 0.0
     goal_readout_loss_weight: float = 0.0
-    plan_with_goal_estimate: bool = False
-    goal_estimate_max_time: float = 0.0625
-    goal_input_noise: float = 0.0
 
     # Plan quality logged during training (0: never), on this many chunks of the batch.
     plan_quality_every: int = 500
@@ -326,18 +305,6 @@ class SkillDiffuserConfig(PreTrainedConfig):
         for name in ("behavior_cloning_loss_weight", "goal_readout_loss_weight"):
             if getattr(self, name) < 0.0:
                 raise ValueError(f"`{name}` must be at least 0. Got {name}={getattr(self, name)}")
-        if self.goal_estimate_max_time < 0:
-            raise ValueError(f"`goal_estimate_max_time` must be at least 0. Got {self.goal_estimate_max_time=}")
-        if self.plan_with_goal_estimate and not self.use_env_state:
-            raise ValueError(
-                "`plan_with_goal_estimate` plans from the estimated goal in place of the env state: it needs "
-                "`use_env_state=true`."
-            )
-        if self.goal_input_noise < 0 or (self.goal_input_noise > 0 and not self.use_env_state):
-            raise ValueError(
-                "`goal_input_noise` must be at least 0, and above 0 it needs `use_env_state=true` (it perturbs "
-                f"the embedded environment state). Got {self.goal_input_noise=} and {self.use_env_state=}"
-            )
         if not 0.0 <= self.condition_dropout < 1.0:
             raise ValueError(f"`condition_dropout` must be in [0, 1). Got {self.condition_dropout=}")
         if self.num_skills < 2:

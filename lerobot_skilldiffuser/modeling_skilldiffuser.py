@@ -11,8 +11,8 @@ Where gradients flow (one backward of commitment + lambda * diffusion + inverse 
 - inverse-dynamics loss: inverse-dynamics MLP and the observation encoder (its latents are not
   detached: this is what makes the latent states action-predictive).
 - training-only auxiliary losses, when weighted in: behavior cloning (an action chunk from its
-  first latent) and goal read-out (`observation.environment_state` from the latents of the planned
-  frames alone, without an embedded environment state) train their heads and the observation encoder.
+  first latent) and goal read-out (`observation.environment_state` from each planned latent) train
+  their heads and the observation encoder.
 - the frozen text encoder gets no gradient (its features are cached per instruction).
 """
 
@@ -49,8 +49,7 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
 
     Rollouts: every `replan_every` steps the policy picks a skill from the instruction and the
     observation history, samples a latent plan with the EMA networks and queues the inverse-dynamics
-    actions of that plan. `current_skill` holds the skill index (B,) of the plan being executed;
-    with `plan_with_goal_estimate`, `goal_estimate` the goal (B, env_dim) it plans towards, normalized.
+    actions of that plan. `current_skill` holds the skill index (B,) of the plan being executed.
     """
 
     config_class = SkillDiffuserConfig
@@ -72,8 +71,6 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.config.observation_keys}
         self._queues[ACTION] = deque(maxlen=self.config.replan_every)
         self.current_skill = None
-        # With `plan_with_goal_estimate`: the goal (B, env_dim) read out at the episode's first step.
-        self.goal_estimate = None
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """A SkillDiffuser card (paper, data, command, codebook usage, eval results), rendered offline."""
@@ -129,26 +126,14 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
                 skill; passing them at every step forces the skill of every plan of the episode.
         """
         self._check_observation_keys(batch)
-        observations = {key: batch[key] for key in self._observed_keys}
-        if self.config.plan_with_goal_estimate:
-            if self.goal_estimate is None:
-                self.goal_estimate = self.model.estimate_goal(observations)
-            observations[OBS_ENV_STATE] = self.goal_estimate
-        self._queues = populate_queues(self._queues, observations)
+        self._queues = populate_queues(self._queues, {key: batch[key] for key in self.config.observation_keys})
         if len(self._queues[ACTION]) == 0:
             actions = self.predict_action_chunk(batch, noise, skill_index)  # (B, H - 1, A)
             self._queues[ACTION].extend(actions[:, : self.config.replan_every].transpose(0, 1))
         return self._queues[ACTION].popleft()
 
-    @property
-    def _observed_keys(self) -> list[str]:
-        """The observation keys read from the env: all but the environment state it estimates, with
-        `plan_with_goal_estimate`."""
-        keys = self.config.observation_keys
-        return [key for key in keys if key != OBS_ENV_STATE] if self.config.plan_with_goal_estimate else keys
-
     def _check_observation_keys(self, batch: dict) -> None:
-        missing = [key for key in self._observed_keys if key not in batch]
+        missing = [key for key in self.config.observation_keys if key not in batch]
         if missing:
             # The goal position is the one key that an env observes only when asked to.
             hint = " (MT10: evaluate with `--env.goal_state=true`)" if OBS_ENV_STATE in missing else ""
@@ -158,14 +143,11 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
         return {key: torch.stack(list(self._queues[key]), dim=1) for key in self.config.observation_keys}
 
     def _history_from_batch(self, batch: dict) -> dict[str, Tensor]:
-        """Per observation key a history (B, n_obs_steps, ...) from a current observation or a history.
-
-        With `plan_with_goal_estimate` the environment state is the goal read out of the earliest frame.
-        """
+        """Per observation key a history (B, n_obs_steps, ...) from a current observation or a history."""
         self._check_observation_keys(batch)
         n_obs = self.config.n_obs_steps
         history = {}
-        for key in self._observed_keys:
+        for key in self.config.observation_keys:
             value, frame_ndim = batch[key], len(self.config.input_features[key].shape)
             if value.ndim == frame_ndim + 1:  # (B, ...): one current observation
                 value = value.unsqueeze(1).expand(-1, n_obs, *value.shape[1:])
@@ -175,9 +157,6 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
                     f"frames (B, {n_obs}, ...); got shape {tuple(value.shape)}."
                 )
             history[key] = value
-        if self.config.plan_with_goal_estimate:
-            goal = self.model.estimate_goal({key: value[:, 0] for key, value in history.items()})  # (B, env_dim)
-            history[OBS_ENV_STATE] = goal.unsqueeze(1).expand(-1, n_obs, -1)
         return history
 
 
@@ -211,10 +190,6 @@ class SkillDiffuserModel(nn.Module):
             if config.goal_readout_loss_weight > 0
             else None
         )
-        # With `plan_with_goal_estimate`: the goal from a detached frame latent early in the episode.
-        self.goal_estimate_head = (
-            nn.Linear(config.hidden_dim, config.env_state_feature.shape[0]) if config.plan_with_goal_estimate else None
-        )
         # The EMA copy that plans: every trained network, not the planner alone. The planner's
         # targets are the encoder's latents, which move as the encoder trains; a planner averaged
         # over past steps only fits latents averaged the same way, and the inverse dynamics that
@@ -246,8 +221,8 @@ class SkillDiffuserModel(nn.Module):
 
     @property
     def readout_heads(self) -> list[nn.Module]:
-        """The heads that read a non-action target out of the latents: the goal read-out and estimate when on."""
-        return [head for head in (self.goal_readout_head, self.goal_estimate_head) if head is not None]
+        """The training-only heads that read a non-action target out of the latents: the goal read-out when on."""
+        return [] if self.goal_readout_head is None else [self.goal_readout_head]
 
     # Latent states and skills.
 
@@ -316,11 +291,7 @@ class SkillDiffuserModel(nn.Module):
         if ACTION not in batch:
             raise ValueError("SkillDiffuser needs `action` in the training batch.")
 
-        if config.goal_input_noise > 0:
-            goal = observations[OBS_ENV_STATE]  # (B, n_obs + H - 1, env_dim)
-            observations[OBS_ENV_STATE] = goal + config.goal_input_noise * torch.randn_like(goal[:, :1])
-        frame_states = self.observation_encoder.frame_embedding(observations)  # (B, n_obs + H - 1, hidden)
-        states = self.observation_encoder.with_env_state(frame_states, observations)
+        states = self.encode_states(observations)  # (B, n_obs + H - 1, hidden)
         skill = self.skill_vector(states[:, :n_obs], tasks)  # (B, hidden)
         quantized, indices, commitment_loss = self.codebook(skill)
         latents = self.to_latent(states[:, n_obs - 1 :])  # (B, H, hidden)
@@ -345,52 +316,18 @@ class SkillDiffuserModel(nn.Module):
             loss = loss + config.behavior_cloning_loss_weight * behavior_cloning_loss
             info["behavior_cloning_loss"] = behavior_cloning_loss.item()
         if self.goal_readout_head is not None:
-            frame_latents = self.to_latent(frame_states[:, n_obs - 1 :])  # (B, H, hidden): without the env state
-            goal_readout_loss = self._goal_readout_loss(batch, frame_latents, plan_is_pad)
+            if OBS_ENV_STATE not in batch:
+                raise ValueError(f"`goal_readout_loss_weight` > 0 needs `{OBS_ENV_STATE}` in the training batch.")
+            goal = batch[OBS_ENV_STATE][:, n_obs - 1 :]  # (B, H, env_dim): the plan's frames
+            goal_readout_loss = _masked_mse(self.goal_readout_head(latents), goal, plan_is_pad)
             loss = loss + config.goal_readout_loss_weight * goal_readout_loss
             info["goal_readout_loss"] = goal_readout_loss.item()
-        if self.goal_estimate_head is not None:
-            goal_estimate_loss = self._goal_estimate_loss(batch, self.to_latent(frame_states[:, n_obs - 1]))
-            loss = loss + goal_estimate_loss  # unweighted: its gradient reaches the head alone
-            info["goal_estimate_loss"] = goal_estimate_loss.item()
         # `planner_ema_step` counts the optimizer steps before this one: probing on the last step of
         # each `plan_quality_every` lands the numbers in lerobot-train's log of that step.
         step = int(self.planner_ema_step)
         if config.plan_quality_every > 0 and step > 0 and (step + 1) % config.plan_quality_every == 0:
             info.update(self._plan_quality_probe(batch, seed=step))
         return loss, info
-
-    def _goal_readout_loss(self, batch: dict, frame_latents: Tensor, plan_is_pad: Tensor | None) -> Tensor:
-        """The read-out's error on the recorded environment state from the plan's frame latents (B, H, hidden)."""
-        goal = _recorded_env_state(batch, "`goal_readout_loss_weight` > 0")[:, self.config.n_obs_steps - 1 :]
-        return _masked_mse(self.goal_readout_head(frame_latents), goal, plan_is_pad)  # goal: (B, H, env_dim)
-
-    def _goal_estimate_loss(self, batch: dict, current_frame_latent: Tensor) -> Tensor:
-        """The goal-estimate head's error on the recorded environment state from the detached latent of each
-        chunk's current frame (B, hidden), on the chunks at most `goal_estimate_max_time` into their episode."""
-        goal = _recorded_env_state(batch, "`plan_with_goal_estimate`")[:, self.config.n_obs_steps - 1]  # (B, env_dim)
-        if "timestamp" not in batch:
-            raise ValueError("`plan_with_goal_estimate` needs the `timestamp` of each chunk in the training batch.")
-        too_late = (batch["timestamp"].reshape(-1, 1) > self.config.goal_estimate_max_time).to(goal.device)  # (B, 1)
-        estimate = self.goal_estimate_head(current_frame_latent.detach())
-        return _masked_mse(estimate[:, None], goal[:, None], too_late)
-
-    def estimate_goal(self, observations: dict[str, Tensor]) -> Tensor:
-        """Current observations (B, ...) -> the goal read out of their frames (B, env_dim), normalized.
-
-        By the goal-estimate head with `plan_with_goal_estimate`, otherwise by the goal read-out; both
-        read the trained (not the EMA) encoder they were trained on, here in eval mode.
-        """
-        head = self.goal_estimate_head if self.goal_estimate_head is not None else self.goal_readout_head
-        if head is None:
-            raise ValueError(
-                "Estimating the goal needs a goal read-out (`goal_readout_loss_weight` > 0) or "
-                "`plan_with_goal_estimate`."
-            )
-        with evaluation_mode(self):
-            current = {key: value[:, None] for key, value in observations.items()}  # (B, 1, ...)
-            frames = self.observation_encoder.frame_embedding(current)  # (B, 1, hidden)
-            return head(self.to_latent(frames[:, 0]))
 
     def _plan_quality_probe(self, batch: dict, seed: int) -> dict[str, float]:
         """Plan quality on the first `plan_quality_batch_size` chunks of a training batch."""
@@ -566,13 +503,6 @@ def _masked_mse(prediction: Tensor, target: Tensor, is_pad: Tensor | None) -> Te
         return error.mean()
     valid = (~is_pad).float()
     return (error * valid).sum() / valid.sum().clamp_min(1.0)
-
-
-def _recorded_env_state(batch: dict, needed_by: str) -> Tensor:
-    """The data's `observation.environment_state` (B, T, env_dim), which `needed_by` trains on."""
-    if OBS_ENV_STATE not in batch:
-        raise ValueError(f"{needed_by} needs `{OBS_ENV_STATE}` in the training batch.")
-    return batch[OBS_ENV_STATE]
 
 
 def _trainable(*modules: nn.Module) -> list[nn.Parameter]:

@@ -141,18 +141,6 @@ class ObservationEncoder(nn.Module):
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """Frames (B, T, C, H, W) per camera (and states (B, T, D)) -> embeddings (B, T, hidden_dim)."""
-        return self.with_env_state(self.frame_embedding(batch), batch)
-
-    def with_env_state(self, frame_embedding: Tensor, batch: dict[str, Tensor]) -> Tensor:
-        """A `frame_embedding` (B, T, hidden_dim) plus, with `use_env_state`, the embedding of the batch's
-        environment state (B, T, env_dim)."""
-        if self.env_state_embedding is None:
-            return frame_embedding
-        return frame_embedding + self.env_state_embedding(batch[OBS_ENV_STATE])
-
-    def frame_embedding(self, batch: dict[str, Tensor]) -> Tensor:
-        """What the frames show (and, with `use_state`, the robot state): (B, T, ...) -> (B, T, hidden_dim),
-        without the environment state."""
         size = self.config.image_size
         embedding = None
         for key in self.image_keys:
@@ -167,6 +155,8 @@ class ObservationEncoder(nn.Module):
             embedding = features if embedding is None else embedding + features
         if self.state_embedding is not None:
             embedding = embedding + self.state_embedding(batch[OBS_STATE])
+        if self.env_state_embedding is not None:
+            embedding = embedding + self.env_state_embedding(batch[OBS_ENV_STATE])
         return embedding
 
 
