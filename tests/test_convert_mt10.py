@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -210,6 +211,10 @@ def test_observations_match_lerobot_metaworld_env():
     action = np.array([0.3, -0.2, 0.1, 1.0], dtype=np.float32)
 
     their_reset, _ = theirs.reset(seed=seed)
+    stale_first_frame = their_reset["pixels"]
+    # lerobot draws its first frame before the reset's kinematics are recomputed, ours after (reset_env).
+    mujoco.mj_forward(theirs._env.model, theirs._env.data)
+    their_reset["pixels"] = np.flip(theirs._env.render(), (0, 1))
     our_reset = observe(ours, reset_env(ours, seed))
     their_step, *_ = theirs.step(action)
     our_step = observe(ours, ours.step(action)[0])
@@ -219,6 +224,7 @@ def test_observations_match_lerobot_metaworld_env():
     for their, our in ((their_reset, our_reset), (their_step, our_step)):
         assert np.array_equal(their["pixels"], our.image)
         assert np.array_equal(their["agent_pos"].astype(np.float32), our.agent_pos)
+    assert not np.array_equal(stale_first_frame, our_reset.image)  # the drawer drawn where it was
 
 
 def test_fast_rendering_turns_off_shadows_and_multisampling():

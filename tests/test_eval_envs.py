@@ -1,5 +1,6 @@
 """Evaluation envs: lerobot's own Meta-World env and our `mt10` env, through lerobot's rollout loop."""
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -69,6 +70,19 @@ def test_mt10_env_frames_match_the_converter(rendering):
     assert observation["pixels"].shape == (1, image_size, image_size, 3)
     np.testing.assert_array_equal(observation["pixels"][0], reference.image)
     np.testing.assert_allclose(observation["agent_pos"][0], reference.agent_pos, rtol=1e-6)
+
+
+def test_mt10_env_first_frame_shows_the_scene_the_reset_made():
+    # metaworld's reset places the objects and the goal without recomputing the scene's kinematics:
+    # a frame rendered right then would draw them where they were (the drawer most visibly).
+    task = "drawer-open-v3"
+    vec_env = MT10EnvConfig(task=task, image_size=32).create_envs(n_envs=1)[task][0]
+    observation, _ = vec_env.reset(seed=5)
+    metaworld_env = vec_env.envs[0]._env
+    mujoco.mj_forward(metaworld_env.model, metaworld_env.data)  # recomputed: what the state looks like
+    recomputed = np.flip(metaworld_env.render(), (0, 1))
+    vec_env.close()
+    np.testing.assert_array_equal(observation["pixels"][0], recomputed)
 
 
 def test_mt10_env_observes_the_goal_when_asked(text_encoder):

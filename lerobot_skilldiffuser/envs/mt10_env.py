@@ -1,10 +1,11 @@
 """The gym env behind `--env.type=mt10`: lerobot's Meta-World env, built by our renderer."""
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from lerobot.envs.metaworld import MetaworldEnv
 
-from .mt10_rendering import make_env
+from .mt10_rendering import make_env, reset_env
 from .mt10_tasks import GOAL_DIM, GOAL_SLICE, Instructions, instruction
 
 GOAL_KEY = "environment_state"  # lerobot's preprocess_observation maps it to observation.environment_state
@@ -58,7 +59,10 @@ class MT10Env(MetaworldEnv):
         if seed is not None:
             self._goal_noise_rng = np.random.default_rng(seed)
         self._goal_offset = self._goal_noise_rng.normal(0.0, self.goal_noise, GOAL_DIM)
-        return super().reset(seed=seed, **kwargs)
+        # lerobot's reset, with the kinematics recomputed before the first frame (see `reset_env`).
+        self._ensure_env()
+        gym.Env.reset(self, seed=seed)
+        return self._format_raw_obs(reset_env(self._env, seed)), {"is_success": False}
 
     def _format_raw_obs(self, raw_obs: np.ndarray) -> dict:
         observation = super()._format_raw_obs(raw_obs)

@@ -13,6 +13,7 @@ frames.
 from dataclasses import dataclass
 
 import metaworld
+import mujoco
 import numpy as np
 from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
@@ -95,10 +96,18 @@ def make_env(
     return env
 
 
-def reset_env(env: SawyerXYZEnv, seed: int) -> np.ndarray:
-    """Start an episode whose object positions follow from `seed`; returns the raw (39,) observation."""
-    env.seed(seed)
+def reset_env(env: SawyerXYZEnv, seed: int | None) -> np.ndarray:
+    """Start an episode whose object positions follow from `seed`; returns the raw (39,) observation.
+
+    metaworld's reset places the objects and the goal marker without recomputing the scene's
+    kinematics, so a frame rendered right after it would draw them where they were before (the
+    drawer visibly elsewhere); recomputing them here (positions only: the next physics step
+    computes the same anyway) makes the episode's first frame show the scene it starts from.
+    """
+    if seed is not None:
+        env.seed(seed)
     raw_observation, _ = env.reset(seed=seed)
+    mujoco.mj_forward(env.model, env.data)
     return raw_observation
 
 
