@@ -99,6 +99,14 @@ class SkillDiffuserConfig(PreTrainedConfig):
             latent (added to the time embedding), besides fixing the plan's first state to it.
             Through it the diffusion loss trains the encoder to represent what the plan depends
             on (object and goal positions); the planned latents themselves stay detached.
+        condition_on_episode_start: Also put the latent of the episode's first frame into that
+            condition (not in the paper; needs `condition_on_current_state`). The first frame shows
+            the scene before the robot has moved: MT10 reach's goal marker beside a hand that has
+            not yet reached it, where later frames show hand and goal together. Training samples
+            fetch that frame `episode_start_lookback` frames back (lerobot clamps to the episode's
+            first frame); rollouts keep the first observation after each `reset()`.
+        episode_start_lookback: Frames back from the current one that the episode's first frame is
+            fetched from in training; at least the longest episode's length.
         noise_scheduler_type: The sampler of plans, a diffusers scheduler on the training betas:
             "DDPM", "DDIM", "DPMSolver" (DPM-Solver++ 2M) or "UniPC" (2nd order). Training is
             the same for every one (the DDPM forward process), so a checkpoint can be sampled
@@ -203,6 +211,8 @@ class SkillDiffuserConfig(PreTrainedConfig):
     condition_dropout: float = 0.25
     guidance_weight: float = 1.2
     condition_on_current_state: bool = True
+    condition_on_episode_start: bool = False
+    episode_start_lookback: int = 10_000
 
     # Noise scheduler.
     noise_scheduler_type: str = "DPMSolver"
@@ -255,6 +265,13 @@ class SkillDiffuserConfig(PreTrainedConfig):
                 "A plan of `horizon` latent states yields `horizon - 1` actions, so `replan_every` must be "
                 f"in [1, horizon - 1]. Got {self.replan_every=} and {self.horizon=}"
             )
+        if self.condition_on_episode_start and not self.condition_on_current_state:
+            raise ValueError(
+                "`condition_on_episode_start` adds the episode's first latent to the current-state condition: "
+                "it needs `condition_on_current_state=true`."
+            )
+        if self.episode_start_lookback < 1:
+            raise ValueError(f"`episode_start_lookback` must be at least 1. Got {self.episode_start_lookback=}")
         if not self.unet_dim_mults or min(self.unet_dim_mults) < 1:
             raise ValueError(f"`unet_dim_mults` must be one or more positive integers. Got {self.unet_dim_mults=}")
         downsampling_factor = 2 ** (len(self.unet_dim_mults) - 1)
@@ -334,9 +351,16 @@ class SkillDiffuserConfig(PreTrainedConfig):
         return self.horizon - 1
 
     @property
+    def episode_start_frames(self) -> int:
+        """Frames before the history in a training sample: 1 (the episode's first) with `condition_on_episode_start`."""
+        return int(self.condition_on_episode_start)
+
+    @property
     def observation_delta_indices(self) -> list[int]:
-        # `n_obs_steps` frames of history ending at the current one, then the rest of the plan.
-        return list(range(1 - self.n_obs_steps, self.horizon))
+        # The episode's first frame when asked for, then `n_obs_steps` frames of history ending at
+        # the current one, then the rest of the plan.
+        episode_start = [-self.episode_start_lookback] if self.condition_on_episode_start else []
+        return episode_start + list(range(1 - self.n_obs_steps, self.horizon))
 
     @property
     def action_delta_indices(self) -> list[int]:

@@ -71,7 +71,9 @@ def _plan_outputs(model: nn.Module, batch: dict, generator: torch.Generator | No
     with evaluation_mode(model):
         observations = model.observations_from_batch(batch)
         history = {key: frames[:, : config.n_obs_steps] for key, frames in observations.items()}
-        planned, skills = model.plan_actions(history, list(batch["task"]), generator=generator)
+        episode_start = model.episode_start_from_batch(batch)
+        tasks = list(batch["task"])
+        planned, skills = model.plan_actions(history, tasks, generator=generator, episode_start=episode_start)
         states = model.encode_states(observations, ema=True)[:, config.n_obs_steps - 1 :]  # (B, H, hidden)
         decoded = model.decode_actions(model.to_latent(states), ema=True)
     target = batch[ACTION]

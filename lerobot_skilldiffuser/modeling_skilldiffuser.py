@@ -71,6 +71,8 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.config.observation_keys}
         self._queues[ACTION] = deque(maxlen=self.config.replan_every)
         self.current_skill = None
+        # With `condition_on_episode_start`: the first observation since the reset, per key (B, ...).
+        self._episode_start: dict[str, Tensor] | None = None
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """A SkillDiffuser card (paper, data, command, codebook usage, eval results), rendered offline."""
@@ -108,7 +110,11 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
         """
         history_filled = len(self._queues[self.config.observation_keys[0]]) > 0
         history = self._history_from_queues() if history_filled else self._history_from_batch(batch)
-        actions, self.current_skill = self.model.plan_actions(history, _tasks(batch), noise, skill_index)
+        # Without a filled history the batch's observations stand for the episode's start too.
+        episode_start = self._episode_start if history_filled else None
+        actions, self.current_skill = self.model.plan_actions(
+            history, _tasks(batch), noise, skill_index, episode_start=episode_start
+        )
         return actions
 
     @torch.no_grad()
@@ -126,7 +132,10 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
                 skill; passing them at every step forces the skill of every plan of the episode.
         """
         self._check_observation_keys(batch)
-        self._queues = populate_queues(self._queues, {key: batch[key] for key in self.config.observation_keys})
+        observations = {key: batch[key] for key in self.config.observation_keys}
+        if self.config.condition_on_episode_start and self._episode_start is None:
+            self._episode_start = observations
+        self._queues = populate_queues(self._queues, observations)
         if len(self._queues[ACTION]) == 0:
             actions = self.predict_action_chunk(batch, noise, skill_index)  # (B, H - 1, A)
             self._queues[ACTION].extend(actions[:, : self.config.replan_every].transpose(0, 1))
@@ -258,28 +267,49 @@ class SkillDiffuserModel(nn.Module):
     # Training.
 
     def observations_from_batch(self, batch: dict) -> dict[str, Tensor]:
-        """The observation frames (B, n_obs_steps + H - 1, ...) the model reads from a training batch."""
+        """The history and plan frames (B, n_obs_steps + H - 1, ...) of a training batch.
+
+        The batch's frames are those of `observation_delta_indices`: with `condition_on_episode_start`
+        the episode's first frame comes before them (`episode_start_from_batch`).
+        """
         config = self.config
-        expected_frames = config.n_obs_steps + config.horizon - 1
+        expected_frames = config.episode_start_frames + config.n_obs_steps + config.horizon - 1
         observations = {}
         for key in config.observation_keys:
             if key not in batch:
                 raise ValueError(f"SkillDiffuser needs `{key}` in the training batch.")
             if batch[key].shape[1] != expected_frames:
                 raise ValueError(
-                    f"`{key}` has {batch[key].shape[1]} frames per sample, expected n_obs_steps + horizon - 1 = "
-                    f"{expected_frames}: load the dataset with the policy's `observation_delta_indices`."
+                    f"`{key}` has {batch[key].shape[1]} frames per sample, expected {expected_frames} (the "
+                    "episode's first frame with condition_on_episode_start, then n_obs_steps + horizon - 1): "
+                    "load the dataset with the policy's `observation_delta_indices`."
                 )
-            observations[key] = batch[key]
+            observations[key] = batch[key][:, config.episode_start_frames :]
         return observations
+
+    def episode_start_from_batch(self, batch: dict) -> dict[str, Tensor] | None:
+        """Per observation key the episode's first frame (B, ...) of each training sample, or None
+        without `condition_on_episode_start`."""
+        if not self.config.condition_on_episode_start:
+            return None
+        self.observations_from_batch(batch)  # the same checks
+        return {key: batch[key][:, 0] for key in self.config.observation_keys}
+
+    def episode_start_latent(self, episode_start: dict[str, Tensor] | None, ema: bool = False) -> Tensor | None:
+        """The planner's latent (B, hidden) of the episode's first observations (B, ...), or None."""
+        if episode_start is None:
+            return None
+        frames = {key: value.unsqueeze(1) for key, value in episode_start.items()}  # (B, 1, ...)
+        return self.to_latent(self.encode_states(frames, ema)[:, 0])
 
     def compute_loss(self, batch: dict) -> tuple[Tensor, dict[str, float]]:
         """
         Args:
             batch: `task` (list[str] of length B); per camera frames (B, n_obs_steps + H - 1, C, h, w)
                 (the states alike with `use_state`, `use_env_state`), the history first, then the current
-                frame and the H - 1 frames after it; `action` (B, H - 1, action_dim); lerobot's
-                `*_is_pad` masks when present.
+                frame and the H - 1 frames after it, all after the episode's first frame with
+                `condition_on_episode_start`; `action` (B, H - 1, action_dim); lerobot's `*_is_pad`
+                masks when present.
         Returns:
             The total loss and a dict of floats: each loss term and the codebook usage of the batch;
             every `plan_quality_every` steps also the plan quality (see `diagnostics`).
@@ -295,9 +325,12 @@ class SkillDiffuserModel(nn.Module):
         skill = self.skill_vector(states[:, :n_obs], tasks)  # (B, hidden)
         quantized, indices, commitment_loss = self.codebook(skill)
         latents = self.to_latent(states[:, n_obs - 1 :])  # (B, H, hidden)
+        episode_start = self.episode_start_latent(self.episode_start_from_batch(batch))  # (B, hidden) or None
 
-        plan_is_pad = _padding_mask(batch, self.observation_encoder.image_keys[0], latents.shape[:2], n_obs - 1)
-        diffusion_loss = self._diffusion_loss(latents.detach(), latents[:, 0], quantized, plan_is_pad)
+        # The batch's per-frame entries (masks, goals) start with the episode's first frame when on.
+        plan_offset = config.episode_start_frames + n_obs - 1
+        plan_is_pad = _padding_mask(batch, self.observation_encoder.image_keys[0], latents.shape[:2], plan_offset)
+        diffusion_loss = self._diffusion_loss(latents.detach(), latents[:, 0], quantized, plan_is_pad, episode_start)
 
         predicted_actions = self.decode_actions(latents)  # (B, H - 1, action_dim)
         action_is_pad = batch.get(f"{ACTION}_is_pad")
@@ -318,7 +351,7 @@ class SkillDiffuserModel(nn.Module):
         if self.goal_readout_head is not None:
             if OBS_ENV_STATE not in batch:
                 raise ValueError(f"`goal_readout_loss_weight` > 0 needs `{OBS_ENV_STATE}` in the training batch.")
-            goal = batch[OBS_ENV_STATE][:, n_obs - 1 :]  # (B, H, env_dim): the plan's frames
+            goal = batch[OBS_ENV_STATE][:, plan_offset:]  # (B, H, env_dim): the plan's frames
             goal_readout_loss = _masked_mse(self.goal_readout_head(latents), goal, plan_is_pad)
             loss = loss + config.goal_readout_loss_weight * goal_readout_loss
             info["goal_readout_loss"] = goal_readout_loss.item()
@@ -343,12 +376,18 @@ class SkillDiffuserModel(nn.Module):
         }
 
     def _diffusion_loss(
-        self, latents: Tensor, current_state: Tensor, skill: Tensor, plan_is_pad: Tensor | None
+        self,
+        latents: Tensor,
+        current_state: Tensor,
+        skill: Tensor,
+        plan_is_pad: Tensor | None,
+        episode_start: Tensor | None = None,
     ) -> Tensor:
         """Denoising loss on detached latent plans (B, H, D); the first state is given, not denoised.
 
-        `current_state` (B, D) is the plan's first latent with its gradient: through the planner's
-        state condition the diffusion loss trains the encoder to represent what the plan depends on.
+        `current_state` (B, D) is the plan's first latent with its gradient, and `episode_start` (B, D)
+        the episode's first (with `condition_on_episode_start`): through the planner's state
+        condition the diffusion loss trains the encoder to represent what the plan depends on.
         """
         batch_size = latents.shape[0]
         noise = torch.randn_like(latents)
@@ -360,7 +399,7 @@ class SkillDiffuserModel(nn.Module):
         keep_condition = torch.bernoulli(
             torch.full((batch_size,), 1.0 - self.config.condition_dropout, device=latents.device)
         )
-        predicted = self.planner(noisy, timestep, skill, keep_condition, current_state)
+        predicted = self.planner(noisy, timestep, skill, keep_condition, current_state, episode_start)
         target = {
             "epsilon": noise,
             "sample": latents,
@@ -412,13 +451,23 @@ class SkillDiffuserModel(nn.Module):
             self._sampling_planner = (key, gemm_planner(planner, dtype))
         return self._sampling_planner[1]
 
-    def guided_prediction(self, planner: nn.Module, noisy_plan: Tensor, timestep: Tensor, skill: Tensor) -> Tensor:
+    def guided_prediction(
+        self,
+        planner: nn.Module,
+        noisy_plan: Tensor,
+        timestep: Tensor,
+        skill: Tensor,
+        episode_start: Tensor | None = None,
+    ) -> Tensor:
         """Classifier-free guidance, u + w * (c - u), shapes (B, H, D): both branches in one batch of 2B."""
         batch_size = noisy_plan.shape[0]
         keep = torch.ones(2 * batch_size, device=noisy_plan.device)
         keep[batch_size:] = 0.0
         current_state = noisy_plan[:, 0].repeat(2, 1)
-        predictions = planner(noisy_plan.repeat(2, 1, 1), timestep.repeat(2), skill.repeat(2, 1), keep, current_state)
+        episode_start = None if episode_start is None else episode_start.repeat(2, 1)
+        predictions = planner(
+            noisy_plan.repeat(2, 1, 1), timestep.repeat(2), skill.repeat(2, 1), keep, current_state, episode_start
+        )
         conditional, unconditional = predictions.chunk(2)
         return unconditional + self.config.guidance_weight * (conditional - unconditional)
 
@@ -428,12 +477,14 @@ class SkillDiffuserModel(nn.Module):
         skill: Tensor,
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
+        episode_start: Tensor | None = None,
     ) -> Tensor:
         """Denoise a latent plan (B, H, D) whose first state is `current_latent` (B, D).
 
         `noise` (B, H, D) is the initial plan; otherwise it is drawn, from `generator` when given
         (which then also draws the sampler's own noise), so that a plan can be reproduced without
-        touching the global RNG.
+        touching the global RNG. `episode_start` (B, D): the episode's first latent, which a planner
+        with `condition_on_episode_start` needs.
         """
         batch_size, dim = current_latent.shape
         device = current_latent.device
@@ -449,7 +500,7 @@ class SkillDiffuserModel(nn.Module):
             plan = torch.cat([current_latent[:, None], plan[:, 1:]], dim=1)
             # 3. Predict with classifier-free guidance and step back.
             timestep = torch.full((batch_size,), int(t), dtype=torch.long, device=device)
-            prediction = self.guided_prediction(planner, plan, timestep, skill)
+            prediction = self.guided_prediction(planner, plan, timestep, skill, episode_start)
             plan = sampler.step(prediction, t, plan, **step_noise).prev_sample
         return torch.cat([current_latent[:, None], plan[:, 1:]], dim=1)
 
@@ -465,11 +516,14 @@ class SkillDiffuserModel(nn.Module):
         noise: Tensor | None = None,
         skill_index: Tensor | None = None,
         generator: torch.Generator | None = None,
+        episode_start: dict[str, Tensor] | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Observation history (B, n_obs_steps, ...) -> actions (B, H - 1, action_dim) and skill indices (B,).
 
         Samples a plan (`sample_plan`) with the EMA networks, in eval mode, and decodes its actions.
         With `skill_index` (B,) the plan uses those codebook entries instead of the predicted skill.
+        With `condition_on_episode_start` the plan is conditioned on `episode_start`, the episode's
+        first observations (B, ...) per key; without them, on the current observations.
         Actions are in the normalized space, clamped to [-1, 1] when actions are min-max normalized.
         """
         with evaluation_mode(self):
@@ -479,7 +533,11 @@ class SkillDiffuserModel(nn.Module):
             else:
                 chosen = skill_index.to(states.device)
                 skill = self.codebook.embed(chosen)
-            latent_plan = self.sample_plan(self.to_latent(states[:, -1]), skill, noise, generator)  # (B, H, hidden)
+            current_latent = self.to_latent(states[:, -1])  # (B, hidden)
+            start_latent = None
+            if self.config.condition_on_episode_start:
+                start_latent = self.episode_start_latent(episode_start, ema=True) if episode_start else current_latent
+            latent_plan = self.sample_plan(current_latent, skill, noise, generator, start_latent)  # (B, H, hidden)
             actions = self.decode_actions(latent_plan, ema=True)
         if self.config.normalization_mapping["ACTION"] == NormalizationMode.MIN_MAX:
             actions = actions.clamp(-1.0, 1.0)

@@ -134,9 +134,12 @@ class SkillConditionedPlanner(nn.Module):
             nn.Mish(),
             nn.Linear(config.condition_mlp_dim, config.unet_dim),
         )
+        # The current latent, and beside it the episode's first with `condition_on_episode_start`.
+        self.condition_on_episode_start = config.condition_on_episode_start
+        state_inputs = config.hidden_dim * (1 + config.episode_start_frames)
         self.state_mlp = (
             nn.Sequential(
-                nn.Linear(config.hidden_dim, config.condition_mlp_dim),
+                nn.Linear(state_inputs, config.condition_mlp_dim),
                 nn.Mish(),
                 nn.Linear(config.condition_mlp_dim, config.unet_dim),
             )
@@ -146,7 +149,13 @@ class SkillConditionedPlanner(nn.Module):
         self.unet = TemporalUnet(config)
 
     def forward(
-        self, noisy_plan: Tensor, timestep: Tensor, skill: Tensor, keep_condition: Tensor, current_state: Tensor
+        self,
+        noisy_plan: Tensor,
+        timestep: Tensor,
+        skill: Tensor,
+        keep_condition: Tensor,
+        current_state: Tensor,
+        episode_start: Tensor | None = None,
     ) -> Tensor:
         """
         Args:
@@ -156,10 +165,19 @@ class SkillConditionedPlanner(nn.Module):
             keep_condition: (B,) 1.0 to condition on the skill, 0.0 to drop it.
             current_state: (B, D) the current latent state, a global condition when
                 `condition_on_current_state` (classifier-free guidance never drops it).
+            episode_start: (B, D) the latent of the episode's first frame, part of that condition;
+                required with `condition_on_episode_start`, ignored without.
         Returns:
             (B, H, D) the prediction (`prediction_type`).
         """
         skill_embed = self.condition_mlp(skill) * keep_condition[:, None]
-        state_embed = self.state_mlp(current_state) if self.state_mlp is not None else None
+        state_embed = None
+        if self.state_mlp is not None:
+            state = current_state
+            if self.condition_on_episode_start:
+                if episode_start is None:
+                    raise ValueError("This planner is conditioned on the episode's first latent: pass `episode_start`.")
+                state = torch.cat([current_state, episode_start], dim=-1)  # (B, 2D)
+            state_embed = self.state_mlp(state)
         return self.unet(noisy_plan, timestep, skill_embed, state_embed)
 

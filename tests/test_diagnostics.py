@@ -22,9 +22,9 @@ def test_plan_quality_is_zero_for_the_dataset_actions_and_one_for_their_mean(pol
     batch = training_batch(policy.config, batch_size=8)
     mean_action = batch["action"].mean(dim=(0, 1))
     skills = torch.tensor([i % len(TASKS) for i in range(8)])
-    model.plan_actions = lambda observations, tasks, generator=None: (batch["action"], skills)
+    model.plan_actions = lambda observations, tasks, **_: (batch["action"], skills)
     assert plan_quality(model, batch).plan == pytest.approx(0.0, abs=1e-9)
-    model.plan_actions = lambda observations, tasks, generator=None: (mean_action.expand_as(batch["action"]), skills)
+    model.plan_actions = lambda observations, tasks, **_: (mean_action.expand_as(batch["action"]), skills)
     quality = plan_quality(model, batch)
     assert quality.plan == pytest.approx(1.0) and quality.first_action > 0
     # One skill per instruction, two instructions in equal shares: I(S; T) = log 2.
@@ -41,7 +41,7 @@ def test_per_task_plan_quality_is_against_each_tasks_own_mean_action(policy):
     task_means = batch["action"].clone()
     for task_chunks in (is_first, ~is_first):
         task_means[task_chunks] = batch["action"][task_chunks].mean(dim=(0, 1))
-    model.plan_actions = lambda observations, tasks, generator=None: (task_means, torch.zeros(8, dtype=torch.long))
+    model.plan_actions = lambda observations, tasks, **_: (task_means, torch.zeros(8, dtype=torch.long))
     quality = plan_quality(model, batch)
     assert quality.plan < 0.5  # knowing the task explains most of the spread over both tasks
     assert sorted(quality.per_task) == sorted(set(tasks))
@@ -57,7 +57,7 @@ def test_per_task_plan_quality_is_nan_where_a_tasks_actions_never_vary(policy):
     is_first = torch.tensor([task == tasks[0] for task in tasks])
     batch["action"][is_first] = 0.3  # one action throughout: its own mean action is exact
     planned = batch["action"] + 0.1
-    model.plan_actions = lambda observations, tasks, generator=None: (planned, torch.zeros(8, dtype=torch.long))
+    model.plan_actions = lambda observations, tasks, **_: (planned, torch.zeros(8, dtype=torch.long))
     quality = plan_quality(model, batch)
     assert math.isfinite(quality.plan)
     assert math.isnan(quality.per_task[tasks[0]].plan)
@@ -70,7 +70,7 @@ def test_plan_quality_ignores_padded_actions(policy):
     batch["action_is_pad"][:, -1] = True
     wrong_on_padding = batch["action"].clone()
     wrong_on_padding[:, -1] += 5.0
-    model.plan_actions = lambda observations, tasks, generator=None: (wrong_on_padding, torch.zeros(4, dtype=torch.long))
+    model.plan_actions = lambda observations, tasks, **_: (wrong_on_padding, torch.zeros(4, dtype=torch.long))
     quality = plan_quality(model, batch)
     assert quality.plan == pytest.approx(0.0, abs=1e-9)
     assert quality.skill_task_mutual_information == 0.0  # one skill for both instructions

@@ -350,7 +350,8 @@ def test_the_planner_denoises_detached_latents_with_the_state_condition_attached
     policy.model.planner.register_forward_pre_hook(lambda module, args: planner_inputs.append(args))
     policy.train()
     policy.forward(training_batch(policy.config))
-    noisy_plan, _, _, _, current_state = planner_inputs[-1]
+    noisy_plan, _, _, _, current_state, episode_start = planner_inputs[-1]
+    assert episode_start is None  # the paper's condition: the current state alone
     assert not noisy_plan.requires_grad  # the planner cannot reshape its own targets
     assert current_state.requires_grad  # the state condition trains the encoder
 
