@@ -14,6 +14,7 @@ NOISE_SCHEDULERS = ("DDPM", "DDIM", "DPMSolver", "UniPC")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 INFERENCE_PRECISIONS = ("auto", "float32", "bfloat16")
+GOAL_READOUT_LATENTS = ("plan", "episode_start")
 # The fields that choose how plans are sampled; none of them changes training.
 SAMPLING_FIELDS = ("noise_scheduler_type", "num_inference_steps", "timestep_spacing", "inference_precision")
 LOREL_CONV_BACKBONE = "lorel_conv"
@@ -146,6 +147,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
             the encoder to put it into the latents the planner plans over. Training only: the
             policy does not read the feature (unless `use_env_state`), so its envs need not
             observe it.
+        goal_readout_latents: Which latents that read-out reads: "plan" (each planned latent state)
+            or "episode_start" (only the latent of the episode's first frame, which needs
+            `condition_on_episode_start`). In later frames the hand stands near MT10 reach's goal,
+            so a read-out fitted on every frame can lean on the hand; the first frame shows the
+            goal before the robot has moved.
         plan_quality_every / plan_quality_batch_size: Every this many training steps (0: never),
             sample plans for the first chunks of the batch and log the plan quality, the first
             action's plan quality and the skill-task mutual information (see `diagnostics`). Keep it
@@ -237,6 +243,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     diffusion_loss_weight: float = 0.005
     behavior_cloning_loss_weight: float = 0.0
     goal_readout_loss_weight: float = 0.0
+    goal_readout_latents: str = "plan"
 
     # Plan quality logged during training (0: never), on this many chunks of the batch.
     plan_quality_every: int = 500
@@ -322,6 +329,15 @@ class SkillDiffuserConfig(PreTrainedConfig):
         for name in ("behavior_cloning_loss_weight", "goal_readout_loss_weight"):
             if getattr(self, name) < 0.0:
                 raise ValueError(f"`{name}` must be at least 0. Got {name}={getattr(self, name)}")
+        if self.goal_readout_latents not in GOAL_READOUT_LATENTS:
+            raise ValueError(
+                f"`goal_readout_latents` must be one of {GOAL_READOUT_LATENTS}. Got {self.goal_readout_latents=}"
+            )
+        if self.goal_readout_latents == "episode_start" and not self.condition_on_episode_start:
+            raise ValueError(
+                "`goal_readout_latents='episode_start'` reads the episode's first latent: "
+                "it needs `condition_on_episode_start=true`."
+            )
         if not 0.0 <= self.condition_dropout < 1.0:
             raise ValueError(f"`condition_dropout` must be in [0, 1). Got {self.condition_dropout=}")
         if self.num_skills < 2:

@@ -351,8 +351,12 @@ class SkillDiffuserModel(nn.Module):
         if self.goal_readout_head is not None:
             if OBS_ENV_STATE not in batch:
                 raise ValueError(f"`goal_readout_loss_weight` > 0 needs `{OBS_ENV_STATE}` in the training batch.")
-            goal = batch[OBS_ENV_STATE][:, plan_offset:]  # (B, H, env_dim): the plan's frames
-            goal_readout_loss = _masked_mse(self.goal_readout_head(latents), goal, plan_is_pad)
+            if config.goal_readout_latents == "episode_start":
+                goal = batch[OBS_ENV_STATE][:, 0]  # (B, env_dim): the episode's first frame
+                goal_readout_loss = F.mse_loss(self.goal_readout_head(episode_start), goal)
+            else:
+                goal = batch[OBS_ENV_STATE][:, plan_offset:]  # (B, H, env_dim): the plan's frames
+                goal_readout_loss = _masked_mse(self.goal_readout_head(latents), goal, plan_is_pad)
             loss = loss + config.goal_readout_loss_weight * goal_readout_loss
             info["goal_readout_loss"] = goal_readout_loss.item()
         # `planner_ema_step` counts the optimizer steps before this one: probing on the last step of

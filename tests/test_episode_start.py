@@ -2,12 +2,14 @@
 
 import pytest
 import torch
+import torch.nn.functional as F  # noqa: N812
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_skilldiffuser.diagnostics import plan_quality
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
-from test_policy import BATCH, rollout_batch, training_batch
+from test_policy import BATCH, GOAL_DIM, goal_config, rollout_batch, training_batch
 from tiny_setup import IMAGE_KEY, make_tiny_dataset, tiny_config
 
 
@@ -108,3 +110,30 @@ def test_rollouts_keep_the_first_observation_until_reset(policy, monkeypatch):
 def test_plan_quality_reads_the_episode_start_of_dataset_chunks(policy):
     quality = plan_quality(policy.model, start_and_plan_batch(policy.config, batch_size=8))
     assert 0 < quality.plan < float("inf")
+
+
+def test_goal_readout_from_the_episode_start_reads_only_the_first_latent(text_encoder):
+    torch.manual_seed(0)
+    config = goal_config(
+        text_encoder, condition_on_episode_start=True, goal_readout_loss_weight=0.5, goal_readout_latents="episode_start"
+    )
+    policy = SkillDiffuserPolicy(config)
+    model = policy.model
+    batch = start_and_plan_batch(config)
+    batch[OBS_ENV_STATE] = torch.randn(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)
+    head_inputs = []
+    model.goal_readout_head.register_forward_pre_hook(lambda module, args: head_inputs.append(args[0]))
+    policy.eval()  # no codebook update
+    _, info = policy.forward(batch)
+    (start,) = head_inputs
+    assert start.shape == (BATCH, config.hidden_dim)  # one latent per sample, not the plan's
+    torch.testing.assert_close(start, model.episode_start_latent(model.episode_start_from_batch(batch)))
+    expected = F.mse_loss(model.goal_readout_head(start), batch[OBS_ENV_STATE][:, 0])  # the first frame's goal
+    assert info["goal_readout_loss"] == pytest.approx(float(expected), rel=1e-5)
+    model.zero_grad()
+    model.goal_readout_head(start).sum().backward()
+    assert sum(p.grad.abs().sum() for p in model.observation_encoder.parameters()) > 0
+    with pytest.raises(ValueError, match="goal_readout_latents.*condition_on_episode_start"):
+        goal_config(text_encoder, goal_readout_loss_weight=0.5, goal_readout_latents="episode_start")
+    with pytest.raises(ValueError, match="goal_readout_latents` must be one of"):
+        goal_config(text_encoder, goal_readout_latents="every")
