@@ -19,10 +19,10 @@ With `--marker_position=true`, out of the exact place where the goal falls in th
 through the camera, no pixels): the best any reading of the marker can do, since one camera does
 not fix the depth along its ray.
 
-The second frame, after one zero action, and not the first: metaworld's reset moves the goal
-marker without recomputing the scene's kinematics, so the frame rendered right after a reset shows
-the marker where the kinematics last put it, not at the new goal (the centroid of the marker's
-pixels does not correlate with the goal there; it does from the first step on).
+The second frame, after one zero action: the frame the README's numbers were measured on, from
+before `reset_env` recomputed the kinematics at reset (until then the first frame showed the marker
+where it last stood). Only the frames a read-out uses are rendered: the held-out ones with
+`--own_readout` or `--fit_data`, none with `--marker_position`.
 """
 
 import json
@@ -98,18 +98,23 @@ class ProbeConfig:
             raise ValueError(f"--fit_frames takes [first, last] with --fit_data. Got {self.fit_frames}")
 
 
-def render_resets(cfg: ProbeConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Frames (N, 3, S, S) in [0, 1] after one zero action and goals (N, 3) of `cfg.episodes` resets."""
+def render_resets(cfg: ProbeConfig, split: int, render: tuple[bool, bool]) -> tuple[Tensor, Tensor, Tensor]:
+    """Goals (N, 3) of `cfg.episodes` resets, and the frames (n, 3, S, S) in [0, 1] after one zero action
+    of the first `split` resets and of the others, each rendered only if `render` says so (else n = 0):
+    rendering is most of the cost."""
     env = make_env(TASK, cfg.image_size, multisampling=cfg.multisampling, supersampling=cfg.supersampling)
-    frames, goals = [], []
+    goals, frames = [], ([], [])
     for episode in range(cfg.episodes):
         reset_env(env, FIRST_SEED + episode)
         raw_observation, *_ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
-        frames.append(observe(env, raw_observation).image)
+        held_out = episode >= split
+        if render[held_out]:
+            frames[held_out].append(observe(env, raw_observation).image)
         goals.append(raw_observation[GOAL_SLICE].copy())
     env.close()
-    frames = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255
-    return frames, torch.from_numpy(np.stack(goals)).float()
+    empty = np.zeros((0, cfg.image_size, cfg.image_size, 3), np.uint8)
+    fit, held_out = (torch.from_numpy(np.stack(f) if f else empty).permute(0, 3, 1, 2).float() / 255 for f in frames)
+    return torch.from_numpy(np.stack(goals)).float(), fit, held_out
 
 
 def make_encoder(cfg: ProbeConfig) -> nn.Module:
@@ -127,19 +132,22 @@ def make_encoder(cfg: ProbeConfig) -> nn.Module:
     return nn.Sequential(encoder_class(config, in_channels=3), nn.Linear(config.hidden_dim, 3))
 
 
-def fresh_encoder_predictions(cfg: ProbeConfig, frames: Tensor, targets: Tensor, split: int) -> tuple[Tensor, str]:
-    """Train a fresh encoder to regress the z-scored goals (N, 3); its held-out predictions and a summary."""
+def fresh_encoder_predictions(cfg: ProbeConfig, frames: Tensor, goals: Tensor, held_out: Tensor) -> tuple[Tensor, str]:
+    """Train a fresh encoder to regress the goals (N, 3) of frames (N, 3, S, S); its goals (meters) for
+    the held-out frames (M, 3, S, S) and a summary."""
+    mean, std = goals.mean(0), goals.std(0)
+    targets = (goals - mean) / std  # z-scored, so that the loss reads against the mean goal's 1.0
     model = make_encoder(cfg)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     for _ in range(cfg.steps):
-        batch = torch.randint(0, split, (cfg.batch_size,))
+        batch = torch.randint(0, len(frames), (cfg.batch_size,))
         loss = ((model(frames[batch]) - targets[batch]) ** 2).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
     model.eval()
     with torch.no_grad():
-        predictions = model(frames[split:])
+        predictions = model(held_out) * std + mean
     summary = (
         f"fresh {model[0].__class__.__name__}, {cfg.steps} steps; "
         f"final training loss (z-scored goal, 1.0 = the mean): {loss.item():.3f}"
@@ -166,12 +174,10 @@ def demo_frames(cfg: ProbeConfig) -> tuple[Tensor, Tensor]:
     return torch.stack(rows[image_key]), torch.stack(rows[OBS_ENV_STATE]).float()
 
 
-def policy_latent_predictions(cfg: ProbeConfig, frames: Tensor, goals: Tensor, split: int) -> tuple[Tensor, str]:
-    """Ridge regression of the goals (N, 3), z-scored as the first `split` are, on a policy's latent states (N, D).
-
-    Fitted on the first `split` frames, or with `cfg.fit_data` on that dataset's reach frames and goals;
-    predicts the frames from `split` on.
-    """
+def policy_latent_predictions(cfg: ProbeConfig, frames: Tensor, goals: Tensor, held_out: Tensor) -> tuple[Tensor, str]:
+    """Ridge regression of goals (meters) on a policy's latent states: fitted on the frames
+    (N, 3, S, S) and their goals (N, 3), or with `cfg.fit_data` on that dataset's reach frames and
+    goals instead; its goals for the held-out frames (M, 3, S, S) and a summary."""
     from bench_learning import load_policy  # the benchmark's loader, next to this script
 
     policy, _, _ = load_policy(cfg.checkpoint, "cpu")
@@ -185,28 +191,26 @@ def policy_latent_predictions(cfg: ProbeConfig, frames: Tensor, goals: Tensor, s
         ]).double()
         return torch.cat([latents, torch.ones(len(latents), 1, dtype=latents.dtype)], dim=1)
 
-    mean, std = goals[:split].mean(0), goals[:split].std(0)
     if cfg.fit_data is None:
-        fit_features, fit_goals, fitted_on = features(frames[:split]), goals[:split], f"{split} resets"
+        fitted_on = f"{len(frames)} resets"
     else:
-        fit_frames, fit_goals = demo_frames(cfg)
-        fit_features = features(fit_frames)
-        fitted_on = f"{len(fit_frames)} {TASK} frames of {cfg.fit_data} (frames {cfg.fit_frames or 'all'})"
+        frames, goals = demo_frames(cfg)
+        fitted_on = f"{len(frames)} {TASK} frames of {cfg.fit_data} (frames {cfg.fit_frames or 'all'})"
+    fit_features = features(frames)
     gram = fit_features.T @ fit_features + cfg.ridge * torch.eye(fit_features.shape[1], dtype=torch.float64)
-    weights = torch.linalg.solve(gram, fit_features.T @ ((fit_goals - mean) / std).double())  # (D + 1, 3)
+    weights = torch.linalg.solve(gram, fit_features.T @ goals.double())  # (D + 1, 3)
     summary = f"linear read-out of {cfg.checkpoint}'s latent states, fitted on {fitted_on}"
-    return (features(frames[split:]) @ weights).float(), summary
+    return (features(held_out) @ weights).float(), summary
 
 
-def own_readout_predictions(cfg: ProbeConfig, frames: Tensor, goals: Tensor, split: int) -> tuple[Tensor, str]:
-    """The checkpoint's own goal read-out on the held-out frames, z-scored as the goals (N, 3) are."""
+def own_readout_predictions(cfg: ProbeConfig, held_out: Tensor) -> tuple[Tensor, str]:
+    """The checkpoint's own goal read-out (meters) of the held-out frames (M, 3, S, S), and a summary."""
     from probe_expert_agreement import goal_readout_estimator  # the agreement probe's, next to this script
 
     estimate = goal_readout_estimator(cfg.checkpoint)
-    images = (frames[split:] * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()  # (M, S, S, 3)
-    estimated = torch.from_numpy(estimate(images)).float()  # (M, 3), meters
-    mean, std = goals[:split].mean(0), goals[:split].std(0)
-    return (estimated - mean) / std, f"{cfg.checkpoint}'s own goal read-out (nothing fitted on these resets)"
+    images = (held_out * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()  # (M, S, S, 3)
+    summary = f"{cfg.checkpoint}'s own goal read-out (nothing fitted on these resets)"
+    return torch.from_numpy(estimate(images)).float(), summary
 
 
 def goal_image_positions(goals: Tensor, image_size: int) -> Tensor:
@@ -226,34 +230,35 @@ def goal_image_positions(goals: Tensor, image_size: int) -> Tensor:
     return focal * in_camera[:, :2] / -in_camera[:, 2:]
 
 
-def marker_position_predictions(cfg: ProbeConfig, goals: Tensor, targets: Tensor, split: int) -> tuple[Tensor, str]:
-    """k-NN regression of the z-scored goals (N, 3) on their exact image positions (N, 2)."""
-    positions = goal_image_positions(goals, cfg.image_size)
-    nearest = torch.cdist(positions[split:], positions[:split]).topk(cfg.neighbours, largest=False).indices
+def marker_position_predictions(cfg: ProbeConfig, goals: Tensor, held_out: Tensor) -> tuple[Tensor, str]:
+    """k-NN regression on the exact image positions of the goals (N, 3): its goals (meters) for the
+    held-out goals (M, 3), and a summary."""
+    positions, held_out_positions = (goal_image_positions(g, cfg.image_size) for g in (goals, held_out))
+    nearest = torch.cdist(held_out_positions, positions).topk(cfg.neighbours, largest=False).indices  # (M, k)
     summary = f"{cfg.neighbours}-nearest-neighbour read-out of the goal's exact image position"
-    return targets[:split][nearest].mean(1), summary  # (M, 3)
+    return goals[nearest].mean(1), summary  # (M, 3)
 
 
 @draccus.wrap()
 def main(cfg: ProbeConfig) -> None:
     torch.manual_seed(cfg.seed)
     start = time.perf_counter()
-    frames, goals = render_resets(cfg)
+    split = int((1 - cfg.held_out_fraction) * cfg.episodes)
+    fits_on_reset_frames = not (cfg.marker_position or cfg.own_readout or cfg.fit_data is not None)
+    goals, frames, held_out = render_resets(cfg, split, render=(fits_on_reset_frames, not cfg.marker_position))
     render_s = time.perf_counter() - start
-    split = int((1 - cfg.held_out_fraction) * len(goals))
-    mean, std = goals[:split].mean(0), goals[:split].std(0)
-    targets = (goals - mean) / std
+    fit_goals, held_out_goals = goals[:split], goals[split:]
     if cfg.marker_position:
-        predictions, summary = marker_position_predictions(cfg, goals, targets, split)
+        predictions, summary = marker_position_predictions(cfg, fit_goals, held_out_goals)
     elif cfg.own_readout:
-        predictions, summary = own_readout_predictions(cfg, frames, goals, split)
+        predictions, summary = own_readout_predictions(cfg, held_out)
     elif cfg.checkpoint is not None:
-        predictions, summary = policy_latent_predictions(cfg, frames, goals, split)
+        predictions, summary = policy_latent_predictions(cfg, frames, fit_goals, held_out)
     else:
-        predictions, summary = fresh_encoder_predictions(cfg, frames, targets, split)
+        predictions, summary = fresh_encoder_predictions(cfg, frames, fit_goals, held_out)
     errors = {
-        "read-out": (predictions * std + mean - goals[split:]).norm(dim=1),
-        "mean goal": (mean - goals[split:]).norm(dim=1),
+        "read-out": (predictions - held_out_goals).norm(dim=1),
+        "mean goal": (fit_goals.mean(0) - held_out_goals).norm(dim=1),
     }
     print(
         f"{TASK} at {cfg.image_size}x{cfg.image_size}, {split} training / {len(goals) - split} held-out resets "

@@ -38,17 +38,28 @@ def test_goals_are_in_view_and_a_ray_through_the_camera_is_one_image_position(pr
 def test_the_image_position_places_goals_better_than_the_mean_but_not_exactly(probe):
     torch.manual_seed(0)
     goals = torch.rand(2000, 3) * (REACH_GOAL_BOX[1] - REACH_GOAL_BOX[0]) + REACH_GOAL_BOX[0]
-    split = 1700
-    mean, std = goals[:split].mean(0), goals[:split].std(0)
+    fit, held_out = goals[:1700], goals[1700:]
     cfg = probe.ProbeConfig(image_size=IMAGE_SIZE, marker_position=True)
-    predictions, _ = probe.marker_position_predictions(cfg, goals, (goals - mean) / std, split)
-    error = (predictions * std + mean - goals[split:]).norm(dim=1)
-    baseline = (mean - goals[split:]).norm(dim=1)
+    predictions, _ = probe.marker_position_predictions(cfg, fit, held_out)
+    error = (predictions - held_out).norm(dim=1)
+    baseline = (fit.mean(0) - held_out).norm(dim=1)
     assert error.median() < baseline.median() / 2
     assert error.median() > 0.005  # the depth along the camera's ray stays unknown
 
 
-def test_the_checkpoints_own_readout_comes_back_in_meters_through_the_goals_z_scores(
+def test_the_rendered_resets_are_only_those_asked_for_and_keep_every_goal(probe):
+    cfg = probe.ProbeConfig(image_size=IMAGE_SIZE, episodes=5)
+    goals, fit, held_out = probe.render_resets(cfg, split=3, render=(False, True))
+    assert goals.shape == (5, 3) and fit.shape == (0, 3, IMAGE_SIZE, IMAGE_SIZE)
+    assert held_out.shape == (2, 3, IMAGE_SIZE, IMAGE_SIZE) and 0 <= held_out.min() and held_out.max() <= 1
+    all_goals, all_fit, all_held_out = probe.render_resets(cfg, split=3, render=(True, True))
+    assert all_fit.shape == (3, 3, IMAGE_SIZE, IMAGE_SIZE)
+    torch.testing.assert_close(all_goals, goals)  # the same resets
+    torch.testing.assert_close(all_held_out, held_out)
+    assert len(goals.unique(dim=0)) == 5  # each reset draws its own goal
+
+
+def test_the_checkpoints_own_readout_comes_back_in_meters(
     probe, text_encoder, tmp_path, monkeypatch
 ):
     monkeypatch.syspath_prepend(str(BENCHMARKS))  # the probe imports the agreement probe next to it
@@ -59,16 +70,13 @@ def test_the_checkpoints_own_readout_comes_back_in_meters_through_the_goals_z_sc
         ),
     )
     torch.manual_seed(0)
-    frames = torch.randint(0, 256, (5, 3, IMAGE_SIZE, IMAGE_SIZE)).float() / 255
-    goals = torch.rand(5, 3)
-    split = 3
+    held_out = torch.randint(0, 256, (2, 3, IMAGE_SIZE, IMAGE_SIZE)).float() / 255
     cfg = probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=checkpoint, own_readout=True)
-    predictions, _ = probe.own_readout_predictions(cfg, frames, goals, split)
+    predictions, _ = probe.own_readout_predictions(cfg, held_out)
     assert predictions.shape == (2, 3)
-    images = (frames[split:] * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    images = (held_out * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
     estimated = torch.from_numpy(load_benchmark("probe_expert_agreement").goal_readout_estimator(checkpoint)(images))
-    mean, std = goals[:split].mean(0), goals[:split].std(0)
-    torch.testing.assert_close(predictions * std + mean, estimated.float())
+    torch.testing.assert_close(predictions, estimated.float())
 
 
 @pytest.fixture(scope="module")
@@ -107,20 +115,19 @@ def test_a_readout_fitted_on_the_demos_predicts_every_held_out_reset(
     policy = untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4, goal_dim=3, goal_readout=True)
     checkpoint = save_checkpoint(tmp_path, *policy)
     torch.manual_seed(0)
-    frames = torch.rand(5, 3, IMAGE_SIZE, IMAGE_SIZE)
-    other_fit_frames = frames.clone()
-    other_fit_frames[:3] = torch.rand(3, 3, IMAGE_SIZE, IMAGE_SIZE)  # the resets a plain read-out fits on
-    goals = torch.rand(5, 3)
+    frames, other_frames = torch.rand(2, 3, 3, IMAGE_SIZE, IMAGE_SIZE)  # the resets a plain read-out fits on
+    held_out = torch.rand(2, 3, IMAGE_SIZE, IMAGE_SIZE)
+    goals = torch.rand(3, 3)
     on_demos = probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=checkpoint, fit_data=reach_demos)
-    predictions, summary = probe.policy_latent_predictions(on_demos, frames, goals, split=3)
+    predictions, summary = probe.policy_latent_predictions(on_demos, frames, goals, held_out)
     assert predictions.shape == (2, 3) and predictions.isfinite().all()
     assert "reach-v3 frames of" in summary
-    # Fitted on the demos, the read-out does not see the first `split` resets; fitted on them, it does.
-    again, _ = probe.policy_latent_predictions(on_demos, other_fit_frames, goals, split=3)
+    # Fitted on the demos, the read-out does not see the resets' frames; fitted on them, it does.
+    again, _ = probe.policy_latent_predictions(on_demos, other_frames, goals, held_out)
     torch.testing.assert_close(again, predictions)
     on_resets = probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=checkpoint)
-    plain, _ = probe.policy_latent_predictions(on_resets, frames, goals, split=3)
-    plain_other, _ = probe.policy_latent_predictions(on_resets, other_fit_frames, goals, split=3)
+    plain, _ = probe.policy_latent_predictions(on_resets, frames, goals, held_out)
+    plain_other, _ = probe.policy_latent_predictions(on_resets, other_frames, goals, held_out)
     assert not torch.allclose(plain, plain_other)
 
 
