@@ -85,6 +85,32 @@ def test_mt10_env_first_frame_shows_the_scene_the_reset_made():
     np.testing.assert_array_equal(observation["pixels"][0], recomputed)
 
 
+def test_mt10_env_render_gives_the_observed_frame_and_draws_only_a_moved_scene():
+    # lerobot-eval renders every step of the episodes it records, after the observation drew that frame.
+    vec_env = MT10EnvConfig(task=TASK, image_size=32).create_envs(n_envs=1)[TASK][0]
+    env = vec_env.envs[0]
+    env.reset(seed=3)
+    metaworld_env = env._env
+    draws = []
+    draw = metaworld_env.render
+    metaworld_env.render = lambda: draws.append(1) or draw()
+    try:
+        observation, *_ = env.step(np.ones(4, dtype=np.float32))
+        drawn_by_the_step = len(draws)
+        frame = env.render()
+        assert len(draws) == drawn_by_the_step  # the step's frame, not drawn again
+        np.testing.assert_array_equal(frame, observation["pixels"])
+        np.testing.assert_array_equal(frame, np.flip(draw(), (0, 1)))  # and the scene as it is
+        metaworld_env.data.qpos[:7] += 0.3  # the arm moved without a step
+        mujoco.mj_forward(metaworld_env.model, metaworld_env.data)
+        moved = env.render()
+        assert len(draws) == drawn_by_the_step + 1
+        assert not np.array_equal(moved, frame)
+        np.testing.assert_array_equal(moved, np.flip(draw(), (0, 1)))
+    finally:
+        vec_env.close()
+
+
 def test_mt10_env_observes_the_goal_when_asked(text_encoder):
     seed = 3
     env_cfg = MT10EnvConfig(task=TASK, image_size=32, goal_state=True)

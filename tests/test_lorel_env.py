@@ -111,6 +111,26 @@ def test_cam0_frame_is_64px_uint8_and_shows_the_scene(collection_env):
     np.testing.assert_allclose(obs["agent_pos"], collection_env.data.qpos, atol=1e-6)
 
 
+def test_render_gives_the_observed_frame_and_draws_only_a_moved_scene(collection_env, monkeypatch):
+    env = collection_env
+    env.reset(seed=1)
+    draws = []
+    draw = env._draw
+    monkeypatch.setattr(env, "_draw", lambda: draws.append(1) or draw())
+    obs, *_ = env.step(np.array([0.5, 0.0, 0.0, 0.0, -1.0]))
+    assert len(draws) == 1
+    frame = env.render()
+    assert len(draws) == 1  # the step's frame, not drawn again
+    np.testing.assert_array_equal(frame, obs["pixels"])
+    np.testing.assert_array_equal(frame, draw())
+    env.data.mocap_pos[0, 0] += 0.2  # the hand's target moved without a step: drawn again
+    env.data.qpos[:7] += 0.3
+    mujoco.mj_forward(env.model, env.data)
+    moved = env.render()
+    assert len(draws) == 2 and not np.array_equal(moved, frame)
+    np.testing.assert_array_equal(moved, draw())
+
+
 # Control.
 
 

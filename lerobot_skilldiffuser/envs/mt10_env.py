@@ -5,6 +5,7 @@ import numpy as np
 from gymnasium import spaces
 from lerobot.envs.metaworld import MetaworldEnv
 
+from .frame_cache import FrameCache
 from .mt10_rendering import make_env, reset_env
 from .mt10_tasks import GOAL_DIM, GOAL_SLICE, Instructions, instruction
 
@@ -18,6 +19,7 @@ class MT10Env(MetaworldEnv):
     lerobot's; only the underlying metaworld env is built by `lerobot_skilldiffuser.envs.mt10_rendering`,
     as the MT10 converter builds it. With `goal_state`, observations also carry the task's goal position,
     offset by `goal_noise` meters (standard deviation per axis) drawn at each reset from the reset's seed.
+    `render()` gives the last observation's frame again while the scene has not moved (`FrameCache`).
     """
 
     def __init__(
@@ -45,6 +47,7 @@ class MT10Env(MetaworldEnv):
         self.goal_noise = goal_noise
         self._goal_noise_rng = np.random.default_rng()
         self._goal_offset = np.zeros(GOAL_DIM)
+        self._frame_cache = FrameCache()
         if goal_state:
             goal_space = spaces.Box(low=-1000.0, high=1000.0, shape=(GOAL_DIM,), dtype=np.float64)
             self.observation_space = spaces.Dict({**self.observation_space.spaces, GOAL_KEY: goal_space})
@@ -66,6 +69,15 @@ class MT10Env(MetaworldEnv):
 
     def _format_raw_obs(self, raw_obs: np.ndarray) -> dict:
         observation = super()._format_raw_obs(raw_obs)
+        self._frame_cache.store(self._env.data, observation["pixels"])
         if self.goal_state:
             observation[GOAL_KEY] = raw_obs[GOAL_SLICE] + self._goal_offset
         return observation
+
+    def render(self) -> np.ndarray:
+        """The current frame (H, W, 3) uint8, as the observation shows it."""
+        self._ensure_env()
+        return self._frame_cache.frame_or_draw(self._env.data, self._draw)
+
+    def _draw(self) -> np.ndarray:
+        return super().render()

@@ -20,6 +20,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from ..frame_cache import FrameCache
 from .data_format import (
     BLACK_MUG_X,
     BLACK_MUG_Y,
@@ -89,6 +90,7 @@ class LorelEnv(gym.Env):
         self.model = build_model(fast_rendering)
         self.data = mujoco.MjData(self.model)
         self._renderer: mujoco.Renderer | None = None
+        self._frame_cache = FrameCache()
         self._object_of_body = self._map_object_bodies()
         self._support_geoms = {self.model.geom(name).id for name in SUPPORT_GEOMS}
         self.observation_space = gym.spaces.Dict(
@@ -125,7 +127,11 @@ class LorelEnv(gym.Env):
         return self._observation(), 0.0, success, truncated, {"is_success": success}
 
     def render(self) -> np.ndarray:
-        """The `cam0` frame, (64, 64, 3) uint8, the right way up."""
+        """The `cam0` frame, (64, 64, 3) uint8, the right way up; drawn again only once the scene has
+        moved (`FrameCache`: lerobot-eval renders each step its observation has drawn already)."""
+        return self._frame_cache.frame_or_draw(self.data, self._draw)
+
+    def _draw(self) -> np.ndarray:
         if self._renderer is None:
             try:
                 self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
