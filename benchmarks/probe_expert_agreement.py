@@ -273,17 +273,23 @@ def format_report(summary: dict, task: str, seeds_from: str, expert_drives: bool
 
 
 def goal_readout_estimator(checkpoint: Path) -> GoalEstimator:
-    """The goal in meters that a SkillDiffuser checkpoint's goal read-out reads from a frame's latent state.
+    """The goal in meters that a SkillDiffuser checkpoint reads from a frame: its environment-state
+    estimator's estimate (`estimate_env_state`), else its goal read-out of the frame's latent state.
 
     The read-out is trained on the latents of the trained (not the EMA) encoder, so it reads those;
-    its output is the normalized `observation.environment_state`, unnormalized with the checkpoint's stats.
+    either output is the normalized `observation.environment_state`, unnormalized with the checkpoint's stats.
     """
     config = PreTrainedConfig.from_pretrained(checkpoint)
     config.device = "cpu"
     policy = get_policy_class(config.type).from_pretrained(checkpoint, config=config).eval()
-    head = getattr(getattr(policy, "model", None), "goal_readout_head", None)
-    if head is None:
-        raise ValueError(f"{checkpoint} has no goal read-out: train it with --policy.goal_readout_loss_weight > 0.")
+    model = getattr(policy, "model", None)
+    estimator = getattr(model, "env_state_estimator", None)
+    head = getattr(model, "goal_readout_head", None)
+    if estimator is None and head is None:
+        raise ValueError(
+            f"{checkpoint} reads no goal: train it with --policy.goal_readout_loss_weight > 0 or "
+            "--policy.estimate_env_state=true."
+        )
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(checkpoint))
     normalizer = next(step for step in preprocessor.steps if isinstance(step, NormalizerProcessorStep))
     unnormalizer = UnnormalizerProcessorStep(
@@ -296,8 +302,11 @@ def goal_readout_estimator(checkpoint: Path) -> GoalEstimator:
     @torch.no_grad()
     def estimate(images: np.ndarray) -> np.ndarray:
         frames = torch.from_numpy(images).permute(0, 3, 1, 2).float()[:, None] / 255  # (B, 1, 3, S, S)
-        latents = policy.model.to_latent(policy.model.encode_states({image_key: frames}))[:, 0]  # (B, hidden)
-        transition = create_transition(observation={OBS_ENV_STATE: head(latents)})
+        if estimator is not None:
+            goals = estimator({image_key: frames[:, 0]})  # (B, env_dim)
+        else:
+            goals = head(model.to_latent(model.encode_states({image_key: frames}))[:, 0])
+        transition = create_transition(observation={OBS_ENV_STATE: goals})
         return unnormalizer(transition)[TransitionKey.OBSERVATION][OBS_ENV_STATE].numpy()
 
     return estimate

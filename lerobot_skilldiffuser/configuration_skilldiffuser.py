@@ -76,6 +76,13 @@ class SkillDiffuserConfig(PreTrainedConfig):
         use_env_state: Add a linear embedding of `observation.environment_state` as well (for
             MT10, the task's goal position: `skilldiffuser-convert mt10 --goal_state=true`,
             `--env.goal_state=true`), a fact the frames hide. Off in the paper's setups.
+        estimate_env_state: With `use_env_state`, embed an estimate of that state instead of the
+            observed one: a separate image encoder with a linear head (`EnvStateEstimator`) reads
+            it from the episode's first frame (needs `condition_on_episode_start`), trained on the
+            data's recorded state (MSE, normalized), its estimate detached for the rest of the
+            policy in training as in rollouts. So the envs need not observe the state: MT10
+            reach's goal, shown by a marker of a pixel or less, is estimated once per episode by
+            a network that learns nothing else. Not in the paper.
         hidden_dim: Width of the skill predictor and of the latent states.
         skill_predictor_layers / skill_predictor_heads / skill_predictor_mlp_dim /
         skill_predictor_dropout: The skill predictor transformer. The paper's dropout of 0.1
@@ -191,6 +198,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     image_random_shift: int = 0
     use_state: bool = False
     use_env_state: bool = False
+    estimate_env_state: bool = False
 
     # Skill predictor.
     hidden_dim: int = 128
@@ -338,6 +346,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
                 "`goal_readout_latents='episode_start'` reads the episode's first latent: "
                 "it needs `condition_on_episode_start=true`."
             )
+        if self.estimate_env_state and not (self.use_env_state and self.condition_on_episode_start):
+            raise ValueError(
+                "`estimate_env_state` estimates the embedded environment state from the episode's first frame: "
+                "it needs `use_env_state=true` and `condition_on_episode_start=true`."
+            )
         if not 0.0 <= self.condition_dropout < 1.0:
             raise ValueError(f"`condition_dropout` must be in [0, 1). Got {self.condition_dropout=}")
         if self.num_skills < 2:
@@ -354,11 +367,12 @@ class SkillDiffuserConfig(PreTrainedConfig):
 
     @property
     def observation_keys(self) -> list[str]:
-        """The observation features the policy reads: every camera, and the states `use_state`/`use_env_state` add."""
+        """The observation features the policy reads: every camera, and the states `use_state`/`use_env_state`
+        add (the environment state not with `estimate_env_state`: the policy estimates it)."""
         return (
             list(self.image_features)
             + ([OBS_STATE] if self.use_state else [])
-            + ([OBS_ENV_STATE] if self.use_env_state else [])
+            + ([OBS_ENV_STATE] if self.use_env_state and not self.estimate_env_state else [])
         )
 
     @property

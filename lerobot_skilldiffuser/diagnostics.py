@@ -69,9 +69,10 @@ class _PlanOutputs:
 def _plan_outputs(model: nn.Module, batch: dict, generator: torch.Generator | None) -> _PlanOutputs:
     config = model.config
     with evaluation_mode(model):
-        observations = model.observations_from_batch(batch)
+        observations, episode_start, _ = model.with_env_state_estimate(
+            model.observations_from_batch(batch), model.episode_start_from_batch(batch)
+        )
         history = {key: frames[:, : config.n_obs_steps] for key, frames in observations.items()}
-        episode_start = model.episode_start_from_batch(batch)
         tasks = list(batch["task"])
         planned, skills = model.plan_actions(history, tasks, generator=generator, episode_start=episode_start)
         states = model.encode_states(observations, ema=True)[:, config.n_obs_steps - 1 :]  # (B, H, hidden)

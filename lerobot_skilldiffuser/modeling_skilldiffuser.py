@@ -37,7 +37,7 @@ from .nn_utils import evaluation_mode, make_mlp
 from .planner import SkillConditionedPlanner, make_noise_scheduler, make_sampler
 from .skills import SkillCodebook, SkillPredictor
 from .text_encoder import FrozenTextEncoder, instruction_list
-from .vision import ObservationEncoder
+from .vision import EnvStateEstimator, ObservationEncoder
 
 TASK = "task"
 # The networks trained by gradient, of which the model keeps an EMA copy for planning.
@@ -199,6 +199,9 @@ class SkillDiffuserModel(nn.Module):
             if config.goal_readout_loss_weight > 0
             else None
         )
+        # With `estimate_env_state`: the environment state from the episode's first frame. Not in the
+        # EMA copy: its estimate is an input to the networks there, as the observed state would be.
+        self.env_state_estimator = EnvStateEstimator(config) if config.estimate_env_state else None
         # The EMA copy that plans: every trained network, not the planner alone. The planner's
         # targets are the encoder's latents, which move as the encoder trains; a planner averaged
         # over past steps only fits latents averaged the same way, and the inverse dynamics that
@@ -218,7 +221,10 @@ class SkillDiffuserModel(nn.Module):
         config = self.config
         return [
             {"params": _trainable(self.planner)},
-            {"params": _trainable(self.observation_encoder, *self.readout_heads), "lr": config.observation_encoder_lr},
+            {
+                "params": _trainable(self.observation_encoder, *self.readout_heads, *self.estimators),
+                "lr": config.observation_encoder_lr,
+            },
             {"params": _trainable(self.skill_predictor, self.codebook), "lr": config.skill_predictor_lr},
             {"params": _trainable(*self.action_heads), "lr": config.inverse_dynamics_lr},
         ]
@@ -232,6 +238,11 @@ class SkillDiffuserModel(nn.Module):
     def readout_heads(self) -> list[nn.Module]:
         """The training-only heads that read a non-action target out of the latents: the goal read-out when on."""
         return [] if self.goal_readout_head is None else [self.goal_readout_head]
+
+    @property
+    def estimators(self) -> list[nn.Module]:
+        """The networks that estimate an input the envs do not observe: the environment state's when on."""
+        return [] if self.env_state_estimator is None else [self.env_state_estimator]
 
     # Latent states and skills.
 
@@ -256,6 +267,7 @@ class SkillDiffuserModel(nn.Module):
     def predict_skill(self, observations: dict[str, Tensor], tasks: list[str]) -> Tensor:
         """Observation history (B, n_obs_steps, ...) -> skill index (B,), with the EMA networks in eval mode."""
         with evaluation_mode(self):
+            observations, _, _ = self.with_env_state_estimate(observations)
             _, indices = self._planning_skill(self.encode_states(observations, ema=True), tasks)
         return indices
 
@@ -302,6 +314,23 @@ class SkillDiffuserModel(nn.Module):
         frames = {key: value.unsqueeze(1) for key, value in episode_start.items()}  # (B, 1, ...)
         return self.to_latent(self.encode_states(frames, ema)[:, 0])
 
+    def with_env_state_estimate(
+        self, observations: dict[str, Tensor], episode_start: dict[str, Tensor] | None = None
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor] | None, Tensor | None]:
+        """With `estimate_env_state`: the observations (B, T, ...) and the episode's first ones (B, ...)
+        per key, each with the environment state estimated from those first frames (from the current
+        ones without them) added, detached; and the estimate (B, env_dim) itself, with its gradient.
+        Otherwise the inputs unchanged and None."""
+        if self.env_state_estimator is None:
+            return observations, episode_start, None
+        first = {key: frames[:, -1] for key, frames in observations.items()} if episode_start is None else episode_start
+        estimate = self.env_state_estimator({key: first[key] for key in self.observation_encoder.image_keys})
+        frames = observations[self.observation_encoder.image_keys[0]].shape[1]
+        observations = {**observations, OBS_ENV_STATE: estimate.detach().unsqueeze(1).expand(-1, frames, -1)}
+        if episode_start is not None:
+            episode_start = {**episode_start, OBS_ENV_STATE: estimate.detach()}
+        return observations, episode_start, estimate
+
     def compute_loss(self, batch: dict) -> tuple[Tensor, dict[str, float]]:
         """
         Args:
@@ -309,7 +338,8 @@ class SkillDiffuserModel(nn.Module):
                 (the states alike with `use_state`, `use_env_state`), the history first, then the current
                 frame and the H - 1 frames after it, all after the episode's first frame with
                 `condition_on_episode_start`; `action` (B, H - 1, action_dim); lerobot's `*_is_pad`
-                masks when present.
+                masks when present. With `estimate_env_state` the recorded environment state is the
+                estimator's target only.
         Returns:
             The total loss and a dict of floats: each loss term and the codebook usage of the batch;
             every `plan_quality_every` steps also the plan quality (see `diagnostics`).
@@ -317,7 +347,9 @@ class SkillDiffuserModel(nn.Module):
         config = self.config
         tasks = _tasks(batch)
         n_obs = config.n_obs_steps
-        observations = self.observations_from_batch(batch)
+        observations, episode_start_frames, env_state_estimate = self.with_env_state_estimate(
+            self.observations_from_batch(batch), self.episode_start_from_batch(batch)
+        )
         if ACTION not in batch:
             raise ValueError("SkillDiffuser needs `action` in the training batch.")
 
@@ -325,7 +357,7 @@ class SkillDiffuserModel(nn.Module):
         skill = self.skill_vector(states[:, :n_obs], tasks)  # (B, hidden)
         quantized, indices, commitment_loss = self.codebook(skill)
         latents = self.to_latent(states[:, n_obs - 1 :])  # (B, H, hidden)
-        episode_start = self.episode_start_latent(self.episode_start_from_batch(batch))  # (B, hidden) or None
+        episode_start = self.episode_start_latent(episode_start_frames)  # (B, hidden) or None
 
         # The batch's per-frame entries (masks, goals) start with the episode's first frame when on.
         plan_offset = config.episode_start_frames + n_obs - 1
@@ -348,6 +380,12 @@ class SkillDiffuserModel(nn.Module):
             behavior_cloning_loss = _masked_mse(cloned_actions, batch[ACTION], action_is_pad)
             loss = loss + config.behavior_cloning_loss_weight * behavior_cloning_loss
             info["behavior_cloning_loss"] = behavior_cloning_loss.item()
+        if env_state_estimate is not None:
+            if OBS_ENV_STATE not in batch:
+                raise ValueError(f"`estimate_env_state` needs `{OBS_ENV_STATE}` in the training batch.")
+            estimate_loss = F.mse_loss(env_state_estimate, batch[OBS_ENV_STATE][:, 0])  # the first frame's state
+            loss = loss + estimate_loss  # unweighted: the estimator shares no parameters with the other terms
+            info["env_state_estimate_loss"] = estimate_loss.item()
         if self.goal_readout_head is not None:
             if OBS_ENV_STATE not in batch:
                 raise ValueError(f"`goal_readout_loss_weight` > 0 needs `{OBS_ENV_STATE}` in the training batch.")
@@ -527,10 +565,12 @@ class SkillDiffuserModel(nn.Module):
         Samples a plan (`sample_plan`) with the EMA networks, in eval mode, and decodes its actions.
         With `skill_index` (B,) the plan uses those codebook entries instead of the predicted skill.
         With `condition_on_episode_start` the plan is conditioned on `episode_start`, the episode's
-        first observations (B, ...) per key; without them, on the current observations.
+        first observations (B, ...) per key; without them, on the current observations. With
+        `estimate_env_state` the environment state is estimated from the same frames.
         Actions are in the normalized space, clamped to [-1, 1] when actions are min-max normalized.
         """
         with evaluation_mode(self):
+            observations, episode_start, _ = self.with_env_state_estimate(observations, episode_start)
             states = self.encode_states(observations, ema=True)  # (B, n_obs, hidden)
             if skill_index is None:
                 skill, chosen = self._planning_skill(states, tasks)

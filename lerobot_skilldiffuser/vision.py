@@ -98,13 +98,14 @@ class ResNetEncoder(nn.Module):
 
 
 class ObservationEncoder(nn.Module):
-    """Sum of one image encoder per camera (and linear state embeddings with `use_state`, `use_env_state`).
+    """Sum of one image encoder per camera (and linear state embeddings with `use_state`, `use_env_state`,
+    unless `images_only`).
 
     Frames of any size are resized to `image_size` first, so the 480x480 frames of lerobot's
     Meta-World env and the 64x64 LOReL frames go through the same network.
     """
 
-    def __init__(self, config: SkillDiffuserConfig):
+    def __init__(self, config: SkillDiffuserConfig, images_only: bool = False):
         super().__init__()
         self.config = config
         encoder_cls = LorelConvEncoder if config.vision_backbone == LOREL_CONV_BACKBONE else ResNetEncoder
@@ -117,10 +118,14 @@ class ObservationEncoder(nn.Module):
             }
         )
         self.state_embedding = (
-            nn.Linear(config.robot_state_feature.shape[0], config.hidden_dim) if config.use_state else None
+            nn.Linear(config.robot_state_feature.shape[0], config.hidden_dim)
+            if config.use_state and not images_only
+            else None
         )
         self.env_state_embedding = (
-            nn.Linear(config.env_state_feature.shape[0], config.hidden_dim) if config.use_env_state else None
+            nn.Linear(config.env_state_feature.shape[0], config.hidden_dim)
+            if config.use_env_state and not images_only
+            else None
         )
 
     def _shift_per_sample(self, images: Tensor, batch_size: int) -> Tensor:
@@ -162,3 +167,18 @@ class ObservationEncoder(nn.Module):
 
 def _module_key(feature_key: str) -> str:
     return feature_key.replace(".", "_")
+
+
+class EnvStateEstimator(nn.Module):
+    """The environment state estimated from one frame per camera (`estimate_env_state`): image encoders
+    of its own, as the policy's, and a linear head."""
+
+    def __init__(self, config: SkillDiffuserConfig):
+        super().__init__()
+        self.images = ObservationEncoder(config, images_only=True)
+        self.head = nn.Linear(config.hidden_dim, config.env_state_feature.shape[0])
+
+    def forward(self, frames: dict[str, Tensor]) -> Tensor:
+        """Frames (B, C, H, W) per camera -> estimated environment state (B, env_dim), normalized as the data's."""
+        embedding = self.images({key: value.unsqueeze(1) for key, value in frames.items()})[:, 0]  # (B, hidden)
+        return self.head(embedding)

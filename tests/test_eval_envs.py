@@ -131,6 +131,18 @@ def test_mt10_env_observes_the_goal_when_asked(text_encoder):
     assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)
 
 
+def test_a_policy_that_estimates_the_goal_rolls_out_where_the_env_does_not_observe_it(text_encoder):
+    policy, preprocessor, postprocessor = untrained_env_policy(
+        text_encoder, image_size=32, state_dim=4, action_dim=4, goal_dim=GOAL_DIM, estimate_goal=True
+    )
+    estimates = []
+    policy.model.env_state_estimator.register_forward_hook(lambda _module, _args, output: estimates.append(output))
+    env_cfg = MT10EnvConfig(task=TASK, image_size=32)  # no goal observed
+    episode = short_rollout(env_cfg, policy, preprocessor, postprocessor)
+    assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)
+    assert len(estimates) >= 1 and estimates[0].shape == (1, GOAL_DIM)
+
+
 def test_mt10_env_goal_noise_offsets_the_observed_goal_once_per_episode():
     noise, seed = 0.03, 3
     env_cfg = MT10EnvConfig(task=TASK, image_size=32, goal_state=True, goal_noise=noise)

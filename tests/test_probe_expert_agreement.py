@@ -163,8 +163,24 @@ def test_the_goal_readout_estimator_unnormalizes_the_checkpoints_readout(probe, 
     np.testing.assert_allclose(probe.goal_readout_estimator(tmp_path)(images), expected, rtol=1e-5, atol=1e-6)
     plain = untrained_env_policy(text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4)
     plain_path = save_checkpoint(tmp_path / "plain", *plain)
-    with pytest.raises(ValueError, match="has no goal read-out"):
+    with pytest.raises(ValueError, match="reads no goal"):
         probe.goal_readout_estimator(plain_path)
+
+
+def test_the_goal_estimator_of_a_checkpoint_that_estimates_its_state_reads_its_estimator(
+    probe, text_encoder, tmp_path
+):
+    low, high = 0.5, 1.5
+    policy, preprocessor, postprocessor = untrained_env_policy(
+        text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4, goal_dim=3, goal_range=(low, high), estimate_goal=True
+    )
+    save_checkpoint(tmp_path, policy, preprocessor, postprocessor)
+    images = np.random.default_rng(0).integers(0, 256, (2, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
+    frames = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255  # (2, 3, S, S)
+    with torch.no_grad():
+        normalized = policy.model.env_state_estimator({IMAGE_KEY: frames})  # (2, 3)
+    expected = low + (normalized.numpy() + 1) / 2 * (high - low)
+    np.testing.assert_allclose(probe.goal_readout_estimator(tmp_path)(images), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_training_seeds_come_from_the_conversion_report(probe, tmp_path):

@@ -190,11 +190,13 @@ def untrained_env_policy(
     goal_dim: int | None = None,
     goal_readout: bool = False,
     goal_range: tuple[float, float] = (-1.0, 1.0),
+    estimate_goal: bool = False,
 ) -> tuple:
     """A tiny untrained SkillDiffuser for an env's features, with processors on [-1, 1] stats.
 
     With `goal_dim`, it also reads `observation.environment_state` (`use_env_state`), or with
-    `goal_readout` only reads it out (`goal_readout_loss_weight=1`); its stats span `goal_range`.
+    `goal_readout` only reads it out (`goal_readout_loss_weight=1`), or with `estimate_goal` embeds
+    its estimate from the episode's first frame (`estimate_env_state`); its stats span `goal_range`.
     Returns (policy in eval mode, preprocessor, postprocessor).
     """
     torch.manual_seed(0)
@@ -214,6 +216,8 @@ def untrained_env_policy(
         **TINY_POLICY_OVERRIDES,
         use_env_state=goal_dim is not None and not goal_readout,
         goal_readout_loss_weight=1.0 if goal_readout else 0.0,
+        condition_on_episode_start=estimate_goal,
+        estimate_env_state=estimate_goal,
     )
     stats = {key: {"min": torch.full((dim,), -1.0), "max": torch.full((dim,), 1.0)} for key, dim in dims.items()}
     if goal_dim is not None:

@@ -1,0 +1,77 @@
+"""`estimate_env_state`: the embedded environment state estimated from the episode's first frame."""
+
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812
+from lerobot.utils.constants import OBS_ENV_STATE
+
+from lerobot_skilldiffuser.diagnostics import plan_quality
+from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
+from test_episode_start import start_and_plan_batch
+from test_policy import BATCH, GOAL_DIM, goal_config, rollout_batch
+from tiny_setup import IMAGE_KEY
+
+
+@pytest.fixture
+def policy(text_encoder):
+    torch.manual_seed(0)
+    config = goal_config(text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True)
+    return SkillDiffuserPolicy(config)
+
+
+def recorded_inputs(module: torch.nn.Module) -> list[torch.Tensor]:
+    inputs = []
+    module.register_forward_pre_hook(lambda _module, args: inputs.append(args[0]))
+    return inputs
+
+
+def test_the_estimate_needs_the_embedded_state_and_the_episode_start(text_encoder):
+    for overrides in ({"use_env_state": True}, {"condition_on_episode_start": True}):
+        with pytest.raises(ValueError, match="estimate_env_state.*use_env_state=true.*condition_on_episode_start"):
+            goal_config(text_encoder, estimate_env_state=True, **overrides)
+    config = goal_config(text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True)
+    assert OBS_ENV_STATE not in config.observation_keys  # the envs need not observe it
+    assert OBS_ENV_STATE in goal_config(text_encoder, use_env_state=True).observation_keys
+
+
+def test_training_embeds_the_detached_estimate_and_fits_it_to_the_first_frames_state(policy):
+    model = policy.model
+    batch = start_and_plan_batch(policy.config)
+    batch[OBS_ENV_STATE] = torch.randn(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)
+    embedded = recorded_inputs(model.observation_encoder.env_state_embedding)
+    policy.eval()  # no codebook update
+    loss, info = policy.forward(batch)
+    estimate = model.env_state_estimator({IMAGE_KEY: batch[IMAGE_KEY][:, 0]})  # (B, env_dim)
+    expected = F.mse_loss(estimate, batch[OBS_ENV_STATE][:, 0])
+    assert info["env_state_estimate_loss"] == pytest.approx(float(expected.detach()), rel=1e-5)
+    history_and_plan, episode_start = embedded  # the encoder's two calls: the frames, then the first frame
+    assert not history_and_plan.requires_grad and not episode_start.requires_grad
+    torch.testing.assert_close(history_and_plan, estimate.detach().unsqueeze(1).expand_as(history_and_plan))
+    torch.testing.assert_close(episode_start.squeeze(1), estimate.detach())
+    model.zero_grad()
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.env_state_estimator.head.parameters())
+    optimized = {id(p) for group in model.optim_groups() for p in group["params"]}
+    assert all(id(p) in optimized for p in model.env_state_estimator.parameters())
+
+
+def test_rollouts_estimate_the_state_from_each_episodes_first_frame(policy):
+    policy.eval()
+    estimator_inputs = recorded_inputs(policy.model.env_state_estimator)
+    episodes = [[rollout_batch() for _ in range(2 * policy.config.replan_every)] for _ in range(2)]
+    for episode in episodes:
+        policy.reset()
+        for observation in episode:
+            action = policy.select_action(observation)  # the batch has no environment state
+            assert action.shape == (BATCH, policy.config.action_feature.shape[0])
+    assert len(estimator_inputs) == 4  # one estimate a plan, two plans an episode
+    for frames, episode in zip(estimator_inputs, [episodes[0], episodes[0], episodes[1], episodes[1]], strict=True):
+        torch.testing.assert_close(frames[IMAGE_KEY], episode[0][IMAGE_KEY])
+
+
+def test_plan_quality_and_skills_use_the_estimate(policy):
+    batch = start_and_plan_batch(policy.config, batch_size=8)
+    quality = plan_quality(policy.model, batch)
+    assert 0 < quality.plan < float("inf")
+    skills = policy.predict_skill(rollout_batch())
+    assert skills.shape == (BATCH,)
