@@ -4,7 +4,8 @@ lerobot-eval calls `env.render()` after every step of the episodes it writes as 
 of each task), and the observation of that step has drawn the same frame already: the same camera at
 the same size. On a CPU renderer (Mesa) drawing a frame costs as much as the rest of a step, so the
 second drawing makes those steps twice as slow. Neither gymnasium nor lerobot keeps the frame, hence
-this cache.
+this cache. A package of its own, importing nothing of ours, so that `envs.mt10_env` and `envs.lorel`
+share it without an import cycle (`tests/test_layers.py`), as `envs.gl`.
 """
 
 from collections.abc import Callable
