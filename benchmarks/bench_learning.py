@@ -55,6 +55,10 @@ PAPER_SIZE_CONFIGS = {
     "skilldiffuser": REPO_ROOT / "configs" / "mt10.json",
 }
 HELD_OUT_SEED_OFFSET = 1  # the held-out episodes come from --collect_seed + 1
+# SkillDiffuser's flags for --estimate_goal: embed an environment state, estimated from the first frame.
+ESTIMATE_GOAL_FLAGS = (
+    "--policy.use_env_state=true", "--policy.condition_on_episode_start=true", "--policy.estimate_env_state=true",
+)
 EVAL_SEED = 100_000  # lerobot-eval's episode seeds, the same for every policy and training seed
 LOG_TAIL_LINES = 30
 
@@ -84,6 +88,10 @@ class LearningBenchmarkConfig:
     # the data record the goal as a training-only target, the policy and its envs never observe it.
     # SkillDiffuser only: lerobot's diffusion policy would read the recorded goal as an input.
     goal_readout: float = 0.0
+    # SkillDiffuser estimates the goal from the episode's first frame with an encoder of its own
+    # (`--policy.estimate_env_state=true`, with `use_env_state` and `condition_on_episode_start`):
+    # the data record the goal as its training target, the envs never observe it. SkillDiffuser only.
+    estimate_goal: bool = False
     # Render the data and the envs with the scene's 4x multisampling (`skilldiffuser-convert mt10
     # --multisampling=true`, `--env.multisampling=true`); without it the goal marker, smaller than a
     # pixel at 32 px, is drawn whole or not at all.
@@ -138,6 +146,11 @@ class LearningBenchmarkConfig:
                 "--goal_readout needs --policies='[skilldiffuser]': lerobot's diffusion policy would read the "
                 "goal recorded for the read-out as an input"
             )
+        if self.estimate_goal and ("diffusion" in self.policies or self.goal_state):
+            raise ValueError(
+                "--estimate_goal needs --policies='[skilldiffuser]' and --goal_state=false: the goal it estimates "
+                "must be neither read nor observed"
+            )
         if self.supersampling < 1:
             raise ValueError(f"--supersampling must be at least 1. Got {self.supersampling}")
         if self.jobs < 1 or self.threads < 1:
@@ -146,6 +159,11 @@ class LearningBenchmarkConfig:
     @property
     def task_list(self) -> str:
         return self.tasks or (ITERATION_TASKS if self.size == "iteration" else HEADLINE_TASKS)
+
+    @property
+    def records_goal(self) -> bool:
+        """The data record the goal: as an input (`goal_state`) or as a training target."""
+        return self.goal_state or self.goal_readout > 0 or self.estimate_goal
 
     @property
     def train_steps(self) -> int | None:
@@ -210,7 +228,7 @@ class Stages:
                 f"--tasks={self.cfg.task_list.replace(HEADLINE_TASKS, 'all')}",
                 f"--episodes_per_task={episodes}", f"--image_size={self.image_size}",
                 f"--workers={self.cfg.workers}", f"--seed={seed}", f"--action_noise={action_noise}",
-                f"--goal_state={str(self.cfg.goal_state or self.cfg.goal_readout > 0).lower()}",
+                f"--goal_state={str(self.cfg.records_goal).lower()}",
                 f"--multisampling={str(self.cfg.multisampling).lower()}",
                 f"--supersampling={self.cfg.supersampling}", "--overwrite=true",
             ],
@@ -243,6 +261,7 @@ class Stages:
                     if policy == "skilldiffuser" and self.cfg.goal_readout > 0
                     else []
                 ),
+                *(ESTIMATE_GOAL_FLAGS if policy == "skilldiffuser" and self.cfg.estimate_goal else []),
                 *shlex.split(getattr(self.cfg, f"{policy}_train_args")),
             ],
             self.checkpoint(policy, seed),
@@ -372,6 +391,8 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
         + (", with the task's goal position observed (--goal_state)" if cfg.goal_state else "")
         + (f", SkillDiffuser trained to read the goal out of its latents (--goal_readout={cfg.goal_readout})"
            if cfg.goal_readout else "")
+        + (", SkillDiffuser estimating the goal from each episode's first frame (--estimate_goal)"
+           if cfg.estimate_goal else "")
         + (", rendered with 4x multisampling (--multisampling)" if cfg.multisampling else "")
         + (f", drawn {cfg.supersampling}x larger and averaged (--supersampling)" if cfg.supersampling > 1 else "")
         + f"; {steps}. "

@@ -145,3 +145,22 @@ def test_multisampling_and_supersampling_reach_the_data_and_the_env(bench, tmp_p
     assert "--supersampling=3" in collect_on and "--env.supersampling=3" in evaluate_on
     with pytest.raises(ValueError, match="--supersampling must be at least 1"):
         bench.LearningBenchmarkConfig(output_dir=tmp_path, supersampling=0)
+
+
+def test_estimate_goal_records_the_goal_and_trains_skilldiffusers_estimator(bench, tmp_path, monkeypatch):
+    commands = []
+    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    config = bench.LearningBenchmarkConfig(output_dir=tmp_path, estimate_goal=True, policies=["skilldiffuser"])
+    stages = bench.Stages(config)
+    stages.collect("train", episodes=2, seed=0)
+    stages.train("skilldiffuser", seed=0)
+    stages.evaluate("skilldiffuser", seed=0)
+    collect, train, evaluate = commands
+    assert "--goal_state=true" in collect  # the estimator's target is recorded
+    assert {"--policy.use_env_state=true", "--policy.estimate_env_state=true",
+            "--policy.condition_on_episode_start=true"} <= set(train)
+    assert "--env.goal_state=false" in evaluate  # but never observed
+    with pytest.raises(ValueError, match="--estimate_goal needs"):
+        bench.LearningBenchmarkConfig(output_dir=tmp_path, estimate_goal=True)
+    with pytest.raises(ValueError, match="--estimate_goal needs"):
+        bench.LearningBenchmarkConfig(output_dir=tmp_path, estimate_goal=True, goal_state=True, policies=["skilldiffuser"])
