@@ -35,6 +35,7 @@ from .fast_inference import gemm_planner, resolve_precision
 from .hub import build_model_card
 from .nn_utils import evaluation_mode, make_mlp
 from .planner import SkillConditionedPlanner, make_noise_scheduler, make_sampler
+from .replay_memory import ReplayMemory
 from .skills import SkillCodebook, SkillPredictor
 from .text_encoder import FrozenTextEncoder, instruction_list
 from .vision import EnvStateEstimator, ObservationEncoder
@@ -202,6 +203,10 @@ class SkillDiffuserModel(nn.Module):
         # With `estimate_env_state`: the environment state from the episode's first frame. Not in the
         # EMA copy: its estimate is an input to the networks there, as the observed state would be.
         self.env_state_estimator = EnvStateEstimator(config) if config.estimate_env_state else None
+        # With `env_state_estimator_replay`: the episode-start frames and states replayed to it.
+        self.env_state_memory = (
+            ReplayMemory(config.env_state_estimator_memory) if config.env_state_estimator_replay > 0 else None
+        )
         # The EMA copy that plans: every trained network, not the planner alone. The planner's
         # targets are the encoder's latents, which move as the encoder trains; a planner averaged
         # over past steps only fits latents averaged the same way, and the inverse dynamics that
@@ -331,6 +336,21 @@ class SkillDiffuserModel(nn.Module):
             episode_start = {**episode_start, OBS_ENV_STATE: estimate.detach()}
         return observations, episode_start, estimate
 
+    def env_state_estimate_loss(
+        self, estimate: Tensor, episode_start: dict[str, Tensor], target: Tensor
+    ) -> Tensor:
+        """The estimator's MSE: its estimate (B, env_dim) from the episode's first frames (B, ...) per key
+        against their recorded state (B, env_dim); with `env_state_estimator_replay`, in training, over
+        those and as many more first frames replayed from the memory, which first stores these."""
+        if self.env_state_memory is None or not self.training:
+            return F.mse_loss(estimate, target)
+        frames = {key: episode_start[key] for key in self.observation_encoder.image_keys}
+        self.env_state_memory.add({**frames, OBS_ENV_STATE: target})
+        replayed = self.env_state_memory.sample(self.config.env_state_estimator_replay)
+        replayed_target = replayed.pop(OBS_ENV_STATE)  # (replay, env_dim)
+        estimates = torch.cat([estimate, self.env_state_estimator(replayed)])  # (B + replay, env_dim)
+        return F.mse_loss(estimates, torch.cat([target, replayed_target]))
+
     def compute_loss(self, batch: dict) -> tuple[Tensor, dict[str, float]]:
         """
         Args:
@@ -383,7 +403,9 @@ class SkillDiffuserModel(nn.Module):
         if env_state_estimate is not None:
             if OBS_ENV_STATE not in batch:
                 raise ValueError(f"`estimate_env_state` needs `{OBS_ENV_STATE}` in the training batch.")
-            estimate_loss = F.mse_loss(env_state_estimate, batch[OBS_ENV_STATE][:, 0])  # the first frame's state
+            estimate_loss = self.env_state_estimate_loss(
+                env_state_estimate, episode_start_frames, batch[OBS_ENV_STATE][:, 0]  # the first frame's state
+            )
             loss = loss + estimate_loss  # unweighted: the estimator shares no parameters with the other terms
             info["env_state_estimate_loss"] = estimate_loss.item()
         if self.goal_readout_head is not None:

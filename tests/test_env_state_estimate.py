@@ -75,3 +75,41 @@ def test_plan_quality_and_skills_use_the_estimate(policy):
     assert 0 < quality.plan < float("inf")
     skills = policy.predict_skill(rollout_batch())
     assert skills.shape == (BATCH,)
+
+
+def test_replay_trains_the_estimator_on_remembered_first_frames_too(text_encoder):
+    torch.manual_seed(0)
+    config = goal_config(
+        text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True,
+        env_state_estimator_replay=6, env_state_estimator_memory=2 * BATCH,
+    )
+    policy = SkillDiffuserPolicy(config)
+    model = policy.model
+    estimator_inputs = recorded_inputs(model.env_state_estimator)
+    batches = [start_and_plan_batch(config) for _ in range(3)]
+    for batch in batches:
+        batch[OBS_ENV_STATE] = torch.randn(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)
+        policy.train()
+        policy.forward(batch)
+    assert len(model.env_state_memory) == 2 * BATCH  # the first batch's frames overwritten by the third's
+    current, replayed = estimator_inputs[-2:]  # the batch's own first frames, then the replayed ones
+    torch.testing.assert_close(current[IMAGE_KEY], batches[-1][IMAGE_KEY][:, 0])
+    assert replayed[IMAGE_KEY].shape == (6, *batches[-1][IMAGE_KEY].shape[2:])
+    remembered = torch.cat([batch[IMAGE_KEY][:, 0] for batch in batches[1:]])  # (2 * BATCH, C, h, w)
+    for frame in replayed[IMAGE_KEY]:
+        assert any(torch.equal(frame, other) for other in remembered)
+    policy.eval()
+    estimator_inputs.clear()
+    policy.forward(batches[0])
+    assert len(estimator_inputs) == 1 and len(model.env_state_memory) == 2 * BATCH  # no replay outside training
+    assert not any("memory" in name for name in model.state_dict())  # not saved with a checkpoint
+
+
+def test_replay_needs_the_estimator(text_encoder):
+    with pytest.raises(ValueError, match="env_state_estimator_replay.*estimate_env_state=true"):
+        goal_config(text_encoder, use_env_state=True, env_state_estimator_replay=4)
+    with pytest.raises(ValueError, match="env_state_estimator_memory` at least 1"):
+        goal_config(
+            text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True,
+            env_state_estimator_replay=4, env_state_estimator_memory=0,
+        )
