@@ -330,8 +330,8 @@ class SkillDiffuserModel(nn.Module):
             return observations, episode_start, None
         first = {key: frames[:, -1] for key, frames in observations.items()} if episode_start is None else episode_start
         estimate = self.env_state_estimator({key: first[key] for key in self.observation_encoder.image_keys})
-        frames = observations[self.observation_encoder.image_keys[0]].shape[1]
-        observations = {**observations, OBS_ENV_STATE: estimate.detach().unsqueeze(1).expand(-1, frames, -1)}
+        steps = observations[self.observation_encoder.image_keys[0]].shape[1]  # T
+        observations = {**observations, OBS_ENV_STATE: estimate.detach().unsqueeze(1).expand(-1, steps, -1)}
         if episode_start is not None:
             episode_start = {**episode_start, OBS_ENV_STATE: estimate.detach()}
         return observations, episode_start, estimate
