@@ -53,6 +53,11 @@ class LorelConvEncoder(nn.Module):
         self.convs = nn.Sequential(*layers)
         self.readout, flat_dim = feature_readout(config, (in_channels, size, size))
         self.mlp = make_mlp([flat_dim, *config.image_encoder_mlp_dims, config.hidden_dim])
+        if config.image_encoder_init == "kaiming":
+            for layer in self.modules():
+                if isinstance(layer, nn.Conv2d | nn.Linear):
+                    nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
+                    nn.init.zeros_(layer.bias)
 
     def forward(self, images: Tensor) -> Tensor:
         """(N, C, S, S) in [0, 1] -> (N, hidden_dim)."""

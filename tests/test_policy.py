@@ -615,6 +615,8 @@ def test_wrong_number_of_frames_is_a_clear_error(policy):
         ({"unet_dim_mults": ()}, "unet_dim_mults"),
         ({"unet_dim_mults": (1, 0)}, "unet_dim_mults"),
         ({"image_encoder_keypoints": 0}, "image_encoder_keypoints"),
+        ({"image_encoder_init": "xavier"}, "image_encoder_init"),
+        ({"image_encoder_init": "kaiming", "vision_backbone": "resnet18"}, "He-initialized already"),
         ({"image_random_shift": -1}, "image_random_shift"),
         ({"image_random_shift": 8}, "image_random_shift"),
         ({"behavior_cloning_loss_weight": -0.1}, "behavior_cloning_loss_weight"),
@@ -672,6 +674,27 @@ def test_lorel_conv_encoder_has_the_paper_shape_at_64px(text_encoder):
     assert encoder.mlp[0].in_features == 1024  # 256 channels x 2 x 2 after 8 convs
     assert [m.out_features for m in encoder.mlp if isinstance(m, torch.nn.Linear)] == [512, 512, 512, 512, 128]
     assert encoder(torch.rand(2, 3, 64, 64)).shape == (2, 128)
+
+
+@pytest.mark.parametrize(("init", "low", "high"), [("pytorch", 0.0, 1e-3), ("kaiming", 0.1, 1.0)])
+def test_kaiming_init_lets_the_frame_through_the_paper_conv_stack(text_encoder, init, low, high):
+    """How much the embedding of different frames differs, against its size, in a fresh 64 px encoder:
+    PyTorch's default init drowns the frame in the layers' biases (about 1e-4), He's keeps it (about 0.3)."""
+    torch.manual_seed(0)
+    config = SkillDiffuserConfig(
+        device="cpu",
+        text_encoder_name=str(text_encoder),
+        image_encoder_init=init,
+        input_features={IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, 64, 64))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    )
+    encoder = LorelConvEncoder(config, in_channels=3)
+    with torch.no_grad():
+        embeddings = encoder(torch.rand(64, 3, 64, 64))  # (64, hidden)
+    spread = embeddings.std(dim=0).mean() / embeddings.abs().mean()
+    assert low < spread < high
+    if init == "kaiming":
+        assert all(layer.bias.abs().max() == 0 for layer in encoder.modules() if isinstance(layer, torch.nn.Conv2d))
 
 
 def test_keypoint_readout_locates_a_one_pixel_marker(text_encoder):
