@@ -61,6 +61,8 @@ class ProbeConfig:
     image_encoder_keypoints: int | None = None
     # The policy's `image_encoder_mlp_dims` to probe instead of the config's (e.g. [256]).
     image_encoder_mlp_dims: list[int] | None = None
+    # The policy's `image_encoder_init` to probe instead of the config's (e.g. "kaiming").
+    image_encoder_init: str | None = None
     image_size: int = 32
     # Keep the scene's 4x multisampling (`--multisampling` of the converter and the env).
     multisampling: bool = False
@@ -119,7 +121,13 @@ def render_resets(cfg: ProbeConfig, split: int, render: tuple[bool, bool]) -> tu
 
 def make_encoder(cfg: ProbeConfig) -> nn.Module:
     policy = json.loads(cfg.policy_config.read_text())["policy"]
-    encoder_keys = ("vision_backbone", "image_encoder_channels", "image_encoder_mlp_dims", "image_encoder_keypoints")
+    encoder_keys = (
+        "vision_backbone",
+        "image_encoder_channels",
+        "image_encoder_mlp_dims",
+        "image_encoder_keypoints",
+        "image_encoder_init",
+    )
     policy.update({key: getattr(cfg, key) for key in encoder_keys if getattr(cfg, key) is not None})
     config = SkillDiffuserConfig(
         device="cpu",

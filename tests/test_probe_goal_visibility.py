@@ -152,3 +152,15 @@ def test_a_dataset_without_goals_is_refused(probe, tmp_path):
 def test_bad_settings_are_refused(probe, overrides, message):
     with pytest.raises(ValueError, match=message):
         probe.ProbeConfig(**overrides)
+
+
+def test_the_probed_encoder_takes_the_overrides_over_the_policy_config(probe):
+    torch.manual_seed(0)
+    default = probe.make_encoder(probe.ProbeConfig(image_size=32))  # mt10_cpu.json's encoder: PyTorch's init
+    kaiming = probe.make_encoder(probe.ProbeConfig(image_size=32, image_encoder_init="kaiming"))
+    biases = [
+        [layer.bias.abs().max().item() for layer in model.modules() if isinstance(layer, torch.nn.Conv2d)]
+        for model in (default, kaiming)
+    ]
+    assert len(biases[1]) == len(json.loads(Path("configs/mt10_cpu.json").read_text())["policy"]["image_encoder_channels"])
+    assert min(biases[0]) > 0 and max(biases[1]) == 0
