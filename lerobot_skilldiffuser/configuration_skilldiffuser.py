@@ -70,10 +70,10 @@ class SkillDiffuserConfig(PreTrainedConfig):
             things such as a goal marker are.
         image_encoder_init: How "lorel_conv" starts: "pytorch" (PyTorch's default init of its conv
             and linear layers, as the paper's code) or "kaiming" (He normal weights for ReLU, fan-in,
-            zero biases; torchvision's ResNets start so already). With PyTorch's defaults each ReLU
-            layer shrinks the frame's signal while its bias adds its own: at the end of the
-            `mt10_cpu.json` stack, the embedding of 64 different frames varies by 3e-4 of its size
-            (with "kaiming", by 0.23), so the encoder starts almost blind to the frame.
+            zero biases; torchvision's ResNets start so already). With PyTorch's defaults each conv and
+            linear layer shrinks the frame's signal while its bias adds its own: at the end of the
+            `mt10_cpu.json` stack the embeddings of 64 of the benchmark's frames differ by 3e-4 of
+            their size (with "kaiming", by 0.23), so the encoder starts almost blind to the frame.
         image_random_shift: Training-only augmentation (DrQ's random shift; the paper has none):
             each training sample's frames, its history and future alike, are shifted by the same
             random offset of up to this many pixels (at `image_size`) in x and y, edges repeated.
