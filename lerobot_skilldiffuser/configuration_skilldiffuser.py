@@ -69,7 +69,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
             keypoints (x, y) instead (lerobot diffusion's read-out), which keeps where small
             things such as a goal marker are.
         image_encoder_init: How "lorel_conv" starts: "pytorch" (PyTorch's default init of its conv
-            and linear layers, as the paper's code) or "kaiming" (He normal weights for ReLU, fan-in,
+            and linear layers) or "kaiming" (He normal weights for ReLU, fan-in,
             zero biases; torchvision's ResNets start so already). With PyTorch's defaults each conv and
             linear layer shrinks the frame's signal while its bias adds its own: at the end of the
             `mt10_cpu.json` stack the embeddings of 64 of the benchmark's frames differ by 3e-4 of
