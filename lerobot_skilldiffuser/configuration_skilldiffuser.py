@@ -344,7 +344,8 @@ class SkillDiffuserConfig(PreTrainedConfig):
         if self.image_encoder_init != "pytorch" and self.vision_backbone != LOREL_CONV_BACKBONE:
             raise ValueError(
                 f"`image_encoder_init` sets up '{LOREL_CONV_BACKBONE}': torchvision's ResNets start He-initialized "
-                f"already. Got {self.image_encoder_init=} with {self.vision_backbone=}"
+                f"already (pass `--policy.image_encoder_init=pytorch` with them). Got {self.image_encoder_init=} "
+                f"with {self.vision_backbone=}"
             )
         if self.text_feature_cache_size < 1:
             raise ValueError(f"`text_feature_cache_size` must be positive. Got {self.text_feature_cache_size=}")
