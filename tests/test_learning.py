@@ -25,6 +25,7 @@ BATCH = 32
 LEARNING_OVERRIDES = {
     **TINY_POLICY_OVERRIDES,
     "image_size": SIZE,
+    "image_encoder_init": "kaiming",
     "num_train_timesteps": 50,
     "prediction_type": "sample",
     "condition_on_current_state": True,
