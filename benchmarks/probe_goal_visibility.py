@@ -61,7 +61,7 @@ class ProbeConfig:
     image_encoder_keypoints: int | None = None
     # The policy's `image_encoder_mlp_dims` to probe instead of the config's (e.g. [256]).
     image_encoder_mlp_dims: list[int] | None = None
-    # The policy's `image_encoder_init` to probe instead of the config's (e.g. "kaiming").
+    # The policy's `image_encoder_init` to probe instead of the config's (e.g. "pytorch").
     image_encoder_init: str | None = None
     image_size: int = 32
     # Keep the scene's 4x multisampling (`--multisampling` of the converter and the env).

@@ -68,12 +68,14 @@ class SkillDiffuserConfig(PreTrainedConfig):
             paper's "lorel_conv"; global pooling for a ResNet). K reads out K spatial-softmax
             keypoints (x, y) instead (lerobot diffusion's read-out), which keeps where small
             things such as a goal marker are.
-        image_encoder_init: How "lorel_conv" starts: "pytorch" (PyTorch's default init of its conv
-            and linear layers) or "kaiming" (He normal weights for ReLU, fan-in,
-            zero biases; torchvision's ResNets start so already). With PyTorch's defaults each conv and
-            linear layer shrinks the frame's signal while its bias adds its own: at the end of the
-            `mt10_cpu.json` stack the embeddings of 64 of the benchmark's frames differ by 3e-4 of
-            their size (with "kaiming", by 0.23), so the encoder starts almost blind to the frame.
+        image_encoder_init: How "lorel_conv" starts: "kaiming" (He normal weights for ReLU, fan-in,
+            zero biases) or "pytorch" (PyTorch's default init of its conv and linear layers).
+            With PyTorch's defaults each conv and linear layer shrinks the frame's signal
+            while its bias adds its own: at the end of the `mt10_cpu.json` stack the embeddings of
+            64 of the benchmark's frames differ by 3e-4 of their size (with "kaiming", by 0.23), so
+            the encoder starts almost blind to the frame (62.5% against 74.2% on the 3-task learning
+            benchmark). torchvision's ResNets keep their own init (He normal already) or their
+            pretrained weights whatever this says.
         image_random_shift: Training-only augmentation (DrQ's random shift; the paper has none):
             each training sample's frames, its history and future alike, are shifted by the same
             random offset of up to this many pixels (at `image_size`) in x and y, edges repeated.
@@ -210,7 +212,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     image_encoder_kernel_size: int = 4
     image_encoder_mlp_dims: tuple[int, ...] = (512, 512, 512, 512)
     image_encoder_keypoints: int | None = None
-    image_encoder_init: str = "pytorch"
+    image_encoder_init: str = "kaiming"
     image_random_shift: int = 0
     use_state: bool = False
     use_env_state: bool = False
@@ -340,12 +342,6 @@ class SkillDiffuserConfig(PreTrainedConfig):
         if self.image_encoder_init not in IMAGE_ENCODER_INITS:
             raise ValueError(
                 f"`image_encoder_init` must be one of {IMAGE_ENCODER_INITS}. Got {self.image_encoder_init=}"
-            )
-        if self.image_encoder_init != "pytorch" and self.vision_backbone != LOREL_CONV_BACKBONE:
-            raise ValueError(
-                f"`image_encoder_init` sets up '{LOREL_CONV_BACKBONE}': torchvision's ResNets start He-initialized "
-                f"already (pass `--policy.image_encoder_init=pytorch` with them). Got {self.image_encoder_init=} "
-                f"with {self.vision_backbone=}"
             )
         if self.text_feature_cache_size < 1:
             raise ValueError(f"`text_feature_cache_size` must be positive. Got {self.text_feature_cache_size=}")

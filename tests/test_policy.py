@@ -616,7 +616,6 @@ def test_wrong_number_of_frames_is_a_clear_error(policy):
         ({"unet_dim_mults": (1, 0)}, "unet_dim_mults"),
         ({"image_encoder_keypoints": 0}, "image_encoder_keypoints"),
         ({"image_encoder_init": "xavier"}, "image_encoder_init"),
-        ({"image_encoder_init": "kaiming", "vision_backbone": "resnet18"}, "He-initialized already"),
         ({"image_random_shift": -1}, "image_random_shift"),
         ({"image_random_shift": 8}, "image_random_shift"),
         ({"behavior_cloning_loss_weight": -0.1}, "behavior_cloning_loss_weight"),

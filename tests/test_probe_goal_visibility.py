@@ -156,11 +156,11 @@ def test_bad_settings_are_refused(probe, overrides, message):
 
 def test_the_probed_encoder_takes_the_overrides_over_the_policy_config(probe):
     torch.manual_seed(0)
-    default = probe.make_encoder(probe.ProbeConfig(image_size=32))  # mt10_cpu.json's encoder: PyTorch's init
-    kaiming = probe.make_encoder(probe.ProbeConfig(image_size=32, image_encoder_init="kaiming"))
+    default = probe.make_encoder(probe.ProbeConfig(image_size=32))  # mt10_cpu.json's encoder: He's init
+    pytorch = probe.make_encoder(probe.ProbeConfig(image_size=32, image_encoder_init="pytorch"))
     biases = [
         [layer.bias.abs().max().item() for layer in model.modules() if isinstance(layer, torch.nn.Conv2d)]
-        for model in (default, kaiming)
+        for model in (default, pytorch)
     ]
-    assert len(biases[1]) == len(json.loads(Path("configs/mt10_cpu.json").read_text())["policy"]["image_encoder_channels"])
-    assert min(biases[0]) > 0 and max(biases[1]) == 0
+    assert len(biases[0]) == len(json.loads(Path("configs/mt10_cpu.json").read_text())["policy"]["image_encoder_channels"])
+    assert max(biases[0]) == 0 and min(biases[1]) > 0
