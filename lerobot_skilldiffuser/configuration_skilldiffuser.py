@@ -73,8 +73,8 @@ class SkillDiffuserConfig(PreTrainedConfig):
             With PyTorch's defaults each conv and linear layer shrinks the frame's signal
             while its bias adds its own: at the end of the `mt10_cpu.json` stack the embeddings of
             64 of the benchmark's frames differ by 3e-4 of their size (with "kaiming", by 0.23), so
-            the encoder starts almost blind to the frame (62.5% against 74.2% on the 3-task learning
-            benchmark). torchvision's ResNets keep their own init (He normal already) or their
+            the encoder starts almost blind to the frame (on the 3-task learning benchmark 62.5%,
+            against 74.2% He-initialized). torchvision's ResNets keep their own init (He normal already) or their
             pretrained weights whatever this says.
         image_random_shift: Training-only augmentation (DrQ's random shift; the paper has none):
             each training sample's frames, its history and future alike, are shifted by the same
