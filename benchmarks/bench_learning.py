@@ -6,7 +6,9 @@
 
 Everything goes through the real console scripts, in this order, each timed:
 1. `skilldiffuser-convert mt10`: scripted-expert demos of the benchmark's tasks (the training set)
-   and a few more episodes from another seed (held out, for the offline plan quality);
+   and a few more episodes from another seed (held out, for the offline plan quality); where the data
+   record the goal only as SkillDiffuser's training target (`--goal_readout`, `--estimate_goal`),
+   `lerobot-edit-dataset` copies both without it for lerobot's diffusion policy, which reads every feature;
 2. `lerobot-train --config_path=configs/mt10_cpu.json` (SkillDiffuser) and
    `--config_path=configs/mt10_cpu_diffusion.json` (lerobot's diffusion policy, CPU-sized), on the
    same data, with the same steps and batch size (the configs' 3000; `HEADLINE_STEPS` at the
@@ -27,6 +29,7 @@ on the same `--output_dir` (delete a stage's folder to redo it).
 import json
 import os
 import shlex
+import shutil
 import statistics
 import subprocess
 import sys
@@ -37,6 +40,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import draccus
+from lerobot.utils.constants import OBS_ENV_STATE
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -55,6 +59,7 @@ PAPER_SIZE_CONFIGS = {
     "skilldiffuser": REPO_ROOT / "configs" / "mt10.json",
 }
 HELD_OUT_SEED_OFFSET = 1  # the held-out episodes come from --collect_seed + 1
+FRAMES_ONLY_SUFFIX = "_frames_only"  # the datasets' copies without the goal, for lerobot's diffusion policy
 # SkillDiffuser's flags for --estimate_goal: embed an environment state, estimated from the first frame.
 ESTIMATE_GOAL_FLAGS = (
     "--policy.use_env_state=true", "--policy.condition_on_episode_start=true", "--policy.estimate_env_state=true",
@@ -85,12 +90,13 @@ class LearningBenchmarkConfig:
     # (`--policy.use_env_state=true`) and lerobot's diffusion policy reads it as its environment state.
     goal_state: bool = False
     # Train SkillDiffuser's goal read-out at this weight (`--policy.goal_readout_loss_weight`; 0: off):
-    # the data record the goal as a training-only target, the policy and its envs never observe it.
-    # SkillDiffuser only: lerobot's diffusion policy would read the recorded goal as an input.
+    # the data record the goal as a training-only target, the policy and its envs never observe it;
+    # lerobot's diffusion policy trains on a copy of the data without it.
     goal_readout: float = 0.0
     # SkillDiffuser estimates the goal from the episode's first frame with an encoder of its own
     # (`--policy.estimate_env_state=true`, with `use_env_state` and `condition_on_episode_start`):
-    # the data record the goal as its training target, the envs never observe it. SkillDiffuser only.
+    # the data record the goal as its training target, the envs never observe it; lerobot's diffusion
+    # policy trains on a copy of the data without it.
     estimate_goal: bool = False
     # Render the data and the envs with the scene's 4x multisampling (`skilldiffuser-convert mt10
     # --multisampling=true`, `--env.multisampling=true`); without it the goal marker, smaller than a
@@ -141,15 +147,10 @@ class LearningBenchmarkConfig:
             raise ValueError(f"--action_noise must be 0 or more. Got {self.action_noise}")
         if self.goal_readout < 0:
             raise ValueError(f"--goal_readout must be 0 or more. Got {self.goal_readout}")
-        if self.goal_readout > 0 and "diffusion" in self.policies:
+        if self.goal_state and (self.goal_readout > 0 or self.estimate_goal):
             raise ValueError(
-                "--goal_readout needs --policies='[skilldiffuser]': lerobot's diffusion policy would read the "
-                "goal recorded for the read-out as an input"
-            )
-        if self.estimate_goal and ("diffusion" in self.policies or self.goal_state):
-            raise ValueError(
-                "--estimate_goal needs --policies='[skilldiffuser]' and --goal_state=false: the goal it estimates "
-                "must be neither read nor observed"
+                "--goal_readout and --estimate_goal need --goal_state=false: the goal they learn must be neither "
+                "read nor observed"
             )
         if self.supersampling < 1:
             raise ValueError(f"--supersampling must be at least 1. Got {self.supersampling}")
@@ -164,6 +165,11 @@ class LearningBenchmarkConfig:
     def records_goal(self) -> bool:
         """The data record the goal: as an input (`goal_state`) or as a training target."""
         return self.goal_state or self.goal_readout > 0 or self.estimate_goal
+
+    @property
+    def goal_is_target_only(self) -> bool:
+        """The data record the goal only as SkillDiffuser's training target, an input to no policy."""
+        return self.records_goal and not self.goal_state
 
     @property
     def train_steps(self) -> int | None:
@@ -235,6 +241,28 @@ class Stages:
             root / "meta" / "info.json",
         )
 
+    def frames_only(self, name: str) -> None:
+        """A copy of dataset `name` without the goal, for lerobot's diffusion policy: it reads every feature."""
+        repo_id, root = self.dataset(name)
+        copy_repo_id, copy_root = self.dataset(f"{name}{FRAMES_ONLY_SUFFIX}")
+        done = copy_root / "meta" / "info.json"
+        if copy_root.exists() and not (done.exists() and f"frames_only_{name}" in self.timings):
+            shutil.rmtree(copy_root)  # an unfinished copy, derived from `root`: nothing is lost
+        self._timed(
+            f"frames_only_{name}",
+            [
+                str(BIN / "lerobot-edit-dataset"), f"--repo_id={repo_id}", f"--root={root}",
+                f"--new_repo_id={copy_repo_id}", f"--new_root={copy_root}",
+                "--operation.type=remove_feature", f"--operation.feature_names=['{OBS_ENV_STATE}']",
+            ],
+            done,
+        )
+
+    def policy_dataset(self, policy: str, name: str) -> tuple[str, Path]:
+        """The dataset `name` as `policy` trains on it or is timed on."""
+        frames_only = policy == "diffusion" and self.cfg.goal_is_target_only
+        return self.dataset(f"{name}{FRAMES_ONLY_SUFFIX}" if frames_only else name)
+
     def run_dir(self, policy: str, seed: int) -> Path:
         return self.root / "runs" / f"{policy}_seed{seed}"
 
@@ -242,7 +270,7 @@ class Stages:
         return self.run_dir(policy, seed) / "train" / "checkpoints" / "last" / "pretrained_model"
 
     def train(self, policy: str, seed: int) -> None:
-        repo_id, root = self.dataset("train")
+        repo_id, root = self.policy_dataset(policy, "train")
         output_dir = self.run_dir(policy, seed) / "train"
         steps = self.cfg.train_steps
         if output_dir.exists() and not self.checkpoint(policy, seed).exists():
@@ -393,6 +421,8 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
            if cfg.goal_readout else "")
         + (", SkillDiffuser estimating the goal from each episode's first frame (--estimate_goal)"
            if cfg.estimate_goal else "")
+        + (", lerobot's diffusion policy on copies of the data without the goal"
+           if "diffusion" in cfg.policies and cfg.goal_is_target_only else "")
         + (", rendered with 4x multisampling (--multisampling)" if cfg.multisampling else "")
         + (f", drawn {cfg.supersampling}x larger and averaged (--supersampling)" if cfg.supersampling > 1 else "")
         + f"; {steps}. "
@@ -422,6 +452,9 @@ def main(cfg: LearningBenchmarkConfig) -> None:
     stages = Stages(cfg)
     stages.collect("train", cfg.episodes_per_task, cfg.collect_seed, cfg.action_noise)
     stages.collect("held_out", cfg.held_out_episodes_per_task, cfg.collect_seed + HELD_OUT_SEED_OFFSET)
+    if "diffusion" in cfg.policies and cfg.goal_is_target_only:
+        for name in ("train", "held_out"):
+            stages.frames_only(name)
     runs = [(policy, seed) for seed in cfg.seeds for policy in cfg.policies]
 
     def train_and_evaluate(policy: str, seed: int) -> None:
@@ -436,7 +469,8 @@ def main(cfg: LearningBenchmarkConfig) -> None:
     held_out = stages.dataset("held_out")
     for policy, seed in runs:
         checkpoint = stages.checkpoint(policy, seed)
-        numbers = {"ms_per_action": ms_per_action(checkpoint, *held_out, cfg.device, cfg.threads)}
+        timed_on = stages.policy_dataset(policy, "held_out")
+        numbers = {"ms_per_action": ms_per_action(checkpoint, *timed_on, cfg.device, cfg.threads)}
         if policy == "skilldiffuser":
             stages.skills(seed)
             quality = plan_quality_on(checkpoint, *held_out, cfg.device, cfg.plan_quality_chunks)

@@ -122,8 +122,8 @@ def test_goal_readout_records_the_goal_for_skilldiffusers_training_only(bench, t
     assert "--policy.goal_readout_loss_weight=0.5" in train
     assert not any("use_env_state" in flag for flag in train)  # but not read
     assert "--env.goal_state=false" in evaluate  # nor observed
-    with pytest.raises(ValueError, match=r"--goal_readout needs --policies='\[skilldiffuser\]'"):
-        bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_readout=0.5)
+    with pytest.raises(ValueError, match="--goal_readout and --estimate_goal need --goal_state=false"):
+        bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_readout=0.5, goal_state=True)
     with pytest.raises(ValueError, match="--goal_readout must be 0 or more"):
         bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_readout=-1.0, policies=["skilldiffuser"])
 
@@ -160,7 +160,25 @@ def test_estimate_goal_records_the_goal_and_trains_skilldiffusers_estimator(benc
     assert {"--policy.use_env_state=true", "--policy.estimate_env_state=true",
             "--policy.condition_on_episode_start=true"} <= set(train)
     assert "--env.goal_state=false" in evaluate  # but never observed
-    with pytest.raises(ValueError, match="--estimate_goal needs"):
-        bench.LearningBenchmarkConfig(output_dir=tmp_path, estimate_goal=True)
-    with pytest.raises(ValueError, match="--estimate_goal needs"):
-        bench.LearningBenchmarkConfig(output_dir=tmp_path, estimate_goal=True, goal_state=True, policies=["skilldiffuser"])
+    with pytest.raises(ValueError, match="--goal_readout and --estimate_goal need --goal_state=false"):
+        bench.LearningBenchmarkConfig(output_dir=tmp_path, estimate_goal=True, goal_state=True)
+
+
+@pytest.mark.parametrize("overrides", [{"estimate_goal": True}, {"goal_readout": 0.5}, {"goal_state": True}])
+def test_lerobot_diffusion_never_reads_a_goal_it_is_not_given(bench, tmp_path, monkeypatch, overrides):
+    commands = []
+    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, **overrides))
+    _, frames_only_root = stages.dataset("train_frames_only")
+    (frames_only_root / "data").mkdir(parents=True)  # a copy left unfinished
+    stages.frames_only("train")
+    assert not frames_only_root.exists()  # cleared for lerobot-edit-dataset, which would refuse to overwrite it
+    stages.train("skilldiffuser", seed=0)
+    stages.train("diffusion", seed=0)
+    copy, train_skilldiffuser, train_diffusion = commands
+    assert {"--operation.type=remove_feature", "--operation.feature_names=['observation.environment_state']",
+            f"--new_root={frames_only_root}"} <= set(copy)
+    assert f"--dataset.root={tmp_path / 'data' / 'train'}" in train_skilldiffuser  # SkillDiffuser learns the goal
+    goal_observed = overrides.get("goal_state", False)  # then both policies read it, from the same data
+    diffusion_root = stages.dataset("train")[1] if goal_observed else frames_only_root
+    assert f"--dataset.root={diffusion_root}" in train_diffusion
