@@ -1,6 +1,7 @@
 """skilldiffuser-skills: skill statistics, plots, forced-skill rollouts and the CLI, on a tiny checkpoint."""
 
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -440,6 +441,26 @@ def run_cli(args: list[str]) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.fixture
+def cli_in_process(monkeypatch, capsys):
+    """Runs the console script's `main()` in this process: (exit code, stderr). The error paths are
+    checked here, a subprocess's import of lerobot costing more than the check; the end-to-end run and
+    the missing-checkpoint case still run the installed script."""
+
+    def run(args: list[str]) -> tuple[int, str]:
+        monkeypatch.setattr(sys, "argv", [cli.PROG, *args])
+        root = logging.getLogger()
+        handlers, level = root.handlers[:], root.level
+        try:
+            code = cli.main()
+        finally:  # main()'s logging.basicConfig(force=True) replaced pytest's log handlers
+            root.handlers[:] = handlers
+            root.setLevel(level)
+        return code, capsys.readouterr().err
+
+    return run
+
+
 def test_cli_end_to_end(checkpoint, tmp_path):
     output_dir = tmp_path / "skills"
     result = run_cli(
@@ -481,29 +502,30 @@ def test_cli_bad_policy_path_fails_with_one_line(tmp_path):
         ("empty instruction", "SkillDiffuser needs a non-empty language instruction (`task`)"),
     ],
 )
-def test_cli_unusable_dataset_fails_with_one_line(checkpoint, tmp_path, dataset_kind, message):
+def test_cli_unusable_dataset_fails_with_one_line(checkpoint, tmp_path, cli_in_process, dataset_kind, message):
     options = {"no camera": {"with_camera": False}, "empty instruction": {"tasks": ("",)}}[dataset_kind]
     dataset = make_tiny_dataset(tmp_path / "dataset", episodes=2, frames=4, **options)
     output_dir = tmp_path / "out"
     args = [f"--policy.path={checkpoint['checkpoint']}", f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset}"]
-    result = run_cli([*args, "--dataset.video_backend=pyav", "--num_workers=0", f"--output_dir={output_dir}"])
-    assert result.returncode == cli.EXIT_USER_ERROR, result.stderr[-2000:]
-    assert "Traceback" not in result.stderr
-    last_line = result.stderr.strip().splitlines()[-1]
+    code, stderr = cli_in_process(
+        [*args, "--dataset.video_backend=pyav", "--num_workers=0", f"--output_dir={output_dir}"]
+    )
+    assert code == cli.EXIT_USER_ERROR, stderr[-2000:]
+    last_line = stderr.strip().splitlines()[-1]
     assert last_line.startswith("skilldiffuser-skills: error: ") and message in last_line, last_line
     assert not output_dir.exists()
 
 
-def test_cli_checkpoint_of_another_policy_type_fails_with_one_line(tmp_path):
+def test_cli_checkpoint_of_another_policy_type_fails_with_one_line(tmp_path, cli_in_process):
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
     other = tmp_path / "diffusion_checkpoint"
     DiffusionConfig(device="cpu").save_pretrained(other)
     output_dir = tmp_path / "out"
-    result = run_cli([f"--policy.path={other}", f"--dataset.repo_id={REPO_ID}", f"--output_dir={output_dir}"])
-    assert result.returncode == cli.EXIT_USER_ERROR, result.stderr[-2000:]
-    assert "Traceback" not in result.stderr
-    last_line = result.stderr.strip().splitlines()[-1]
+    args = [f"--policy.path={other}", f"--dataset.repo_id={REPO_ID}", f"--output_dir={output_dir}"]
+    code, stderr = cli_in_process(args)
+    assert code == cli.EXIT_USER_ERROR, stderr[-2000:]
+    last_line = stderr.strip().splitlines()[-1]
     expected = f"--policy.path={other} is a 'diffusion' policy, not 'skilldiffuser'"
     assert last_line == f"skilldiffuser-skills: error: {expected}"
     assert not output_dir.exists()
@@ -533,13 +555,12 @@ def _broken_checkpoint(checkpoint: dict, tmp_path: Path, breakage: str) -> Path:
         ("no processor files", "incomplete checkpoint"),
     ],
 )
-def test_cli_broken_checkpoint_fails_with_one_line(checkpoint, tmp_path, breakage, message):
+def test_cli_broken_checkpoint_fails_with_one_line(checkpoint, tmp_path, cli_in_process, breakage, message):
     broken = _broken_checkpoint(checkpoint, tmp_path, breakage)
     output_dir = tmp_path / "out"
     args = [f"--policy.path={broken}", f"--dataset.repo_id={REPO_ID}", f"--dataset.root={checkpoint['dataset']}"]
-    result = run_cli([*args, f"--output_dir={output_dir}"])
-    assert result.returncode == cli.EXIT_USER_ERROR, result.stderr[-2000:]
-    assert "Traceback" not in result.stderr
-    last_line = result.stderr.strip().splitlines()[-1]
+    code, stderr = cli_in_process([*args, f"--output_dir={output_dir}"])
+    assert code == cli.EXIT_USER_ERROR, stderr[-2000:]
+    last_line = stderr.strip().splitlines()[-1]
     assert last_line.startswith(f"skilldiffuser-skills: error: --policy.path={broken}: {message}")
     assert not output_dir.exists()
