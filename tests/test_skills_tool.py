@@ -511,6 +511,7 @@ def test_cli_unusable_dataset_fails_with_one_line(checkpoint, tmp_path, cli_in_p
         [*args, "--dataset.video_backend=pyav", "--num_workers=0", f"--output_dir={output_dir}"]
     )
     assert code == cli.EXIT_USER_ERROR, stderr[-2000:]
+    assert "Traceback" not in stderr
     last_line = stderr.strip().splitlines()[-1]
     assert last_line.startswith("skilldiffuser-skills: error: ") and message in last_line, last_line
     assert not output_dir.exists()
@@ -525,6 +526,7 @@ def test_cli_checkpoint_of_another_policy_type_fails_with_one_line(tmp_path, cli
     args = [f"--policy.path={other}", f"--dataset.repo_id={REPO_ID}", f"--output_dir={output_dir}"]
     code, stderr = cli_in_process(args)
     assert code == cli.EXIT_USER_ERROR, stderr[-2000:]
+    assert "Traceback" not in stderr
     last_line = stderr.strip().splitlines()[-1]
     expected = f"--policy.path={other} is a 'diffusion' policy, not 'skilldiffuser'"
     assert last_line == f"skilldiffuser-skills: error: {expected}"
@@ -561,6 +563,7 @@ def test_cli_broken_checkpoint_fails_with_one_line(checkpoint, tmp_path, cli_in_
     args = [f"--policy.path={broken}", f"--dataset.repo_id={REPO_ID}", f"--dataset.root={checkpoint['dataset']}"]
     code, stderr = cli_in_process([*args, f"--output_dir={output_dir}"])
     assert code == cli.EXIT_USER_ERROR, stderr[-2000:]
+    assert "Traceback" not in stderr
     last_line = stderr.strip().splitlines()[-1]
     assert last_line.startswith(f"skilldiffuser-skills: error: --policy.path={broken}: {message}")
     assert not output_dir.exists()
