@@ -16,7 +16,6 @@ Options are draccus-style `--key=value`; a boolean option may also be given bare
 User errors print one line and exit with status 2; an interrupted run exits with status 130.
 """
 
-import logging
 import sys
 import typing
 from collections.abc import Callable, Sequence
@@ -27,6 +26,7 @@ from draccus.utils import DecodingError, ParsingError
 
 from dataset_conversion.configs import AggregateConfig, LorelCollectConfig, LorelConvertConfig, Mt10ConvertConfig
 from dataset_conversion.errors import ConversionInputError
+from lerobot_skilldiffuser.console_logging import console_logging
 
 PROG = "skilldiffuser-convert"
 EXIT_USER_ERROR = 2
@@ -131,15 +131,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DecodingError as err:
         return _fail(err)
 
-    # force: importing lerobot already gave the root logger a WARNING handler (a module-level logging.debug)
-    logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
-    try:
-        subcommand.run(cfg)
-    except ConversionInputError as err:
-        return _fail(err)
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; --root was left as it was, and the same command resumes", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    with console_logging():
+        try:
+            subcommand.run(cfg)
+        except ConversionInputError as err:
+            return _fail(err)
+        except KeyboardInterrupt:
+            print(f"{PROG}: interrupted; --root was left as it was, and the same command resumes", file=sys.stderr)
+            return EXIT_INTERRUPTED
     return 0
 
 

@@ -1,6 +1,7 @@
 """`skilldiffuser-convert lorel` on small synthetic LOReL files, read back with LeRobotDataset."""
 
 import json
+import logging
 import signal
 import subprocess
 import sys
@@ -440,6 +441,17 @@ def test_bad_option_fails_with_one_line(tmp_path, capsys):
 
 
 # Output safety.
+
+
+def test_main_logs_to_the_console_and_puts_the_root_logger_back(tmp_path, capsys):
+    # A handler left on the root logger writes to this test's stderr capture after pytest closed it
+    # ("--- Logging error ---" in every later test of the process that logs).
+    files = write_lorel_files(tmp_path, {"Text Description": LABELS}, steps=2, height=4, width=4)
+    root_logger = logging.getLogger()
+    handlers, level = root_logger.handlers[:], root_logger.level
+    assert main(lorel_args(files, tmp_path / "out")) == 0
+    assert (root_logger.handlers, root_logger.level) == (handlers, level)
+    assert f"{len(KEPT)} episodes" in capsys.readouterr().err
 
 
 def test_existing_root_needs_overwrite(tmp_path, capsys):

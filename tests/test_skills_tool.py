@@ -451,11 +451,8 @@ def cli_in_process(monkeypatch, capsys):
         monkeypatch.setattr(sys, "argv", [cli.PROG, *args])
         root = logging.getLogger()
         handlers, level = root.handlers[:], root.level
-        try:
-            code = cli.main()
-        finally:  # main()'s logging.basicConfig(force=True) replaced pytest's log handlers
-            root.handlers[:] = handlers
-            root.setLevel(level)
+        code = cli.main()
+        assert (root.handlers, root.level) == (handlers, level), "main() left its console logging on the root logger"
         return code, capsys.readouterr().err
 
     return run

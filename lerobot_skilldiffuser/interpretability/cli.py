@@ -40,6 +40,7 @@ from lerobot.processor.pipeline import ProcessorMigrationError
 from lerobot.utils.import_utils import register_third_party_plugins
 from safetensors import SafetensorError
 
+from ..console_logging import console_logging
 from ..load_errors import STATE_DICT_MISMATCH_SIGNS, load_failure, one_line
 from ..modeling_skilldiffuser import SkillDiffuserPolicy
 from ..skill_statistics import (
@@ -398,18 +399,17 @@ def _fail(message: object) -> int:
 
 
 def main() -> int:
-    # force: importing lerobot already gave the root logger a WARNING handler (a module-level logging.debug)
-    logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
     register_third_party_plugins()
-    try:
-        skills_main()
-    except ParsingError as err:  # raised around an error from the config's __post_init__
-        return _fail(err.__cause__ or err)
-    except SkillsToolError as err:
-        return _fail(err)
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; --output_dir was left as it was", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    with console_logging():
+        try:
+            skills_main()
+        except ParsingError as err:  # raised around an error from the config's __post_init__
+            return _fail(err.__cause__ or err)
+        except SkillsToolError as err:
+            return _fail(err)
+        except KeyboardInterrupt:
+            print(f"{PROG}: interrupted; --output_dir was left as it was", file=sys.stderr)
+            return EXIT_INTERRUPTED
     return 0
 
 
