@@ -6,9 +6,10 @@
 
 Everything goes through the real console scripts, in this order, each timed:
 1. `skilldiffuser-convert mt10`: scripted-expert demos of the benchmark's tasks (the training set)
-   and a few more episodes from another seed (held out, for the offline plan quality); where the data
-   record the goal only as SkillDiffuser's training target (`--goal_readout`, `--estimate_goal`),
-   `lerobot-edit-dataset` copies both without it for lerobot's diffusion policy, which reads every feature;
+   and a few more episodes from another seed (held out, for the offline plan quality). The data record
+   the goal, SkillDiffuser's training target (configs/mt10_cpu.json estimates it from the first frame);
+   unless both policies observe it (`--goal_state`), `lerobot-edit-dataset` copies both sets without it
+   for lerobot's diffusion policy, which reads every feature;
 2. `lerobot-train --config_path=configs/mt10_cpu.json` (SkillDiffuser) and
    `--config_path=configs/mt10_cpu_diffusion.json` (lerobot's diffusion policy, CPU-sized), on the
    same data, with the same steps and batch size (the configs' 3000; `HEADLINE_STEPS` at the
@@ -42,6 +43,8 @@ from pathlib import Path
 import draccus
 from lerobot.utils.constants import OBS_ENV_STATE
 
+from lerobot_skilldiffuser.envs.mt10_tasks import default_supersampling
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ITERATION_TASKS = "reach-v3,drawer-open-v3,button-press-topdown-v3"
@@ -60,9 +63,9 @@ PAPER_SIZE_CONFIGS = {
 }
 HELD_OUT_SEED_OFFSET = 1  # the held-out episodes come from --collect_seed + 1
 FRAMES_ONLY_SUFFIX = "_frames_only"  # the datasets' copies without the goal, for lerobot's diffusion policy
-# SkillDiffuser's flags for --estimate_goal: embed an environment state, estimated from the first frame.
-ESTIMATE_GOAL_FLAGS = (
-    "--policy.use_env_state=true", "--policy.condition_on_episode_start=true", "--policy.estimate_env_state=true",
+# SkillDiffuser's flags for --goal_state: embed the observed goal instead of its estimate.
+OBSERVED_GOAL_FLAGS = (
+    "--policy.use_env_state=true", "--policy.estimate_env_state=false", "--policy.env_state_estimator_replay=0",
 )
 EVAL_SEED = 100_000  # lerobot-eval's episode seeds, the same for every policy and training seed
 LOG_TAIL_LINES = 30
@@ -85,26 +88,21 @@ class LearningBenchmarkConfig:
     # `skilldiffuser-convert mt10 --action_noise` of the training set (DART: noise on the executed
     # actions, the expert's own recorded); the held-out set stays noiseless, so plan qualities compare.
     action_noise: float = 0.0
-    # Give both policies the task's goal position: the data record it (`skilldiffuser-convert mt10
-    # --goal_state=true`), the envs observe it (`--env.goal_state=true`), SkillDiffuser embeds it
-    # (`--policy.use_env_state=true`) and lerobot's diffusion policy reads it as its environment state.
+    # Give both policies the task's goal position: the envs observe it (`--env.goal_state=true`),
+    # SkillDiffuser embeds it instead of its estimate (OBSERVED_GOAL_FLAGS) and lerobot's diffusion
+    # policy reads it as its environment state. Otherwise the goal is SkillDiffuser's training target
+    # only, the envs never observe it, and lerobot's diffusion policy trains on copies without it.
     goal_state: bool = False
-    # Train SkillDiffuser's goal read-out at this weight (`--policy.goal_readout_loss_weight`; 0: off):
-    # the data record the goal as a training-only target, the policy and its envs never observe it;
-    # lerobot's diffusion policy trains on a copy of the data without it.
+    # Train SkillDiffuser's goal read-out at this weight (`--policy.goal_readout_loss_weight`; 0: off).
     goal_readout: float = 0.0
-    # SkillDiffuser estimates the goal from the episode's first frame with an encoder of its own
-    # (`--policy.estimate_env_state=true`, with `use_env_state` and `condition_on_episode_start`):
-    # the data record the goal as its training target, the envs never observe it; lerobot's diffusion
-    # policy trains on a copy of the data without it.
-    estimate_goal: bool = False
     # Render the data and the envs with the scene's 4x multisampling (`skilldiffuser-convert mt10
     # --multisampling=true`, `--env.multisampling=true`); without it the goal marker, smaller than a
     # pixel at 32 px, is drawn whole or not at all.
     multisampling: bool = False
     # Draw the data's and the envs' frames this many times larger and average them down
-    # (`skilldiffuser-convert mt10 --supersampling`, `--env.supersampling`); 1: off.
-    supersampling: int = 1
+    # (`skilldiffuser-convert mt10 --supersampling`, `--env.supersampling`); 1: off; unset: their
+    # default (4 at 32 px).
+    supersampling: int | None = None
     # lerobot-eval episodes per task.
     eval_episodes: int = 20
     # Training steps of every policy (checkpointed at the last one); None: the configs' own steps
@@ -147,12 +145,9 @@ class LearningBenchmarkConfig:
             raise ValueError(f"--action_noise must be 0 or more. Got {self.action_noise}")
         if self.goal_readout < 0:
             raise ValueError(f"--goal_readout must be 0 or more. Got {self.goal_readout}")
-        if self.goal_state and (self.goal_readout > 0 or self.estimate_goal):
-            raise ValueError(
-                "--goal_readout and --estimate_goal need --goal_state=false: the goal they learn must be neither "
-                "read nor observed"
-            )
-        if self.supersampling < 1:
+        if self.goal_state and self.goal_readout > 0:
+            raise ValueError("--goal_readout needs --goal_state=false: the goal it learns must not be observed")
+        if self.supersampling is not None and self.supersampling < 1:
             raise ValueError(f"--supersampling must be at least 1. Got {self.supersampling}")
         if self.jobs < 1 or self.threads < 1:
             raise ValueError(f"--jobs and --threads must be at least 1. Got {self.jobs=} and {self.threads=}")
@@ -162,14 +157,9 @@ class LearningBenchmarkConfig:
         return self.tasks or (ITERATION_TASKS if self.size == "iteration" else HEADLINE_TASKS)
 
     @property
-    def records_goal(self) -> bool:
-        """The data record the goal: as an input (`goal_state`) or as a training target."""
-        return self.goal_state or self.goal_readout > 0 or self.estimate_goal
-
-    @property
-    def goal_is_target_only(self) -> bool:
-        """The data record the goal only as SkillDiffuser's training target, an input to no policy."""
-        return self.records_goal and not self.goal_state
+    def supersampling_flags(self) -> list[str]:
+        """The converter's and the env's `--supersampling` flag, none for their default."""
+        return [] if self.supersampling is None else [f"--supersampling={self.supersampling}"]
 
     @property
     def train_steps(self) -> int | None:
@@ -211,6 +201,7 @@ class Stages:
         # The frame size of the data and the envs: SkillDiffuser's `policy.image_size`, as in the issue's
         # protocol; lerobot's diffusion policy takes the frames as they come (and resizes them itself).
         self.image_size = cfg.image_size or policy_image_size(cfg.policy_config("skilldiffuser"))
+        self.supersampling = cfg.supersampling or default_supersampling(self.image_size)
 
     def _timed(self, name: str, argv: list[str], done: Path) -> None:
         if done.exists() and name in self.timings:
@@ -234,9 +225,8 @@ class Stages:
                 f"--tasks={self.cfg.task_list.replace(HEADLINE_TASKS, 'all')}",
                 f"--episodes_per_task={episodes}", f"--image_size={self.image_size}",
                 f"--workers={self.cfg.workers}", f"--seed={seed}", f"--action_noise={action_noise}",
-                f"--goal_state={str(self.cfg.records_goal).lower()}",
-                f"--multisampling={str(self.cfg.multisampling).lower()}",
-                f"--supersampling={self.cfg.supersampling}", "--overwrite=true",
+                "--goal_state=true", f"--multisampling={str(self.cfg.multisampling).lower()}",
+                *self.cfg.supersampling_flags, "--overwrite=true",
             ],
             root / "meta" / "info.json",
         )
@@ -260,7 +250,7 @@ class Stages:
 
     def policy_dataset(self, policy: str, name: str) -> tuple[str, Path]:
         """The dataset `name` as `policy` trains on it or is timed on."""
-        frames_only = policy == "diffusion" and self.cfg.goal_is_target_only
+        frames_only = policy == "diffusion" and not self.cfg.goal_state
         return self.dataset(f"{name}{FRAMES_ONLY_SUFFIX}" if frames_only else name)
 
     def run_dir(self, policy: str, seed: int) -> Path:
@@ -283,13 +273,12 @@ class Stages:
                 f"--seed={seed}", f"--policy.device={self.cfg.device}",
                 *([] if steps is None else [f"--steps={steps}", f"--save_freq={steps}"]),
                 *([f"--policy.image_size={self.image_size}"] if policy == "skilldiffuser" else []),
-                *(["--policy.use_env_state=true"] if policy == "skilldiffuser" and self.cfg.goal_state else []),
+                *(OBSERVED_GOAL_FLAGS if policy == "skilldiffuser" and self.cfg.goal_state else []),
                 *(
                     [f"--policy.goal_readout_loss_weight={self.cfg.goal_readout}"]
                     if policy == "skilldiffuser" and self.cfg.goal_readout > 0
                     else []
                 ),
-                *(ESTIMATE_GOAL_FLAGS if policy == "skilldiffuser" and self.cfg.estimate_goal else []),
                 *shlex.split(getattr(self.cfg, f"{policy}_train_args")),
             ],
             self.checkpoint(policy, seed),
@@ -304,7 +293,7 @@ class Stages:
                 "--env.type=mt10", f"--env.task={self.cfg.task_list}", f"--env.image_size={self.image_size}",
                 f"--env.goal_state={str(self.cfg.goal_state).lower()}",
                 f"--env.multisampling={str(self.cfg.multisampling).lower()}",
-                f"--env.supersampling={self.cfg.supersampling}",
+                *(f"--env.{flag[2:]}" for flag in self.cfg.supersampling_flags),
                 f"--eval.n_episodes={self.cfg.eval_episodes}", "--eval.batch_size=1",
                 f"--policy.device={self.cfg.device}", f"--seed={EVAL_SEED}", f"--output_dir={output_dir}",
             ],
@@ -419,12 +408,10 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
         + (", with the task's goal position observed (--goal_state)" if cfg.goal_state else "")
         + (f", SkillDiffuser trained to read the goal out of its latents (--goal_readout={cfg.goal_readout})"
            if cfg.goal_readout else "")
-        + (", SkillDiffuser estimating the goal from each episode's first frame (--estimate_goal)"
-           if cfg.estimate_goal else "")
         + (", lerobot's diffusion policy on copies of the data without the goal"
-           if "diffusion" in cfg.policies and cfg.goal_is_target_only else "")
+           if "diffusion" in cfg.policies and not cfg.goal_state else "")
         + (", rendered with 4x multisampling (--multisampling)" if cfg.multisampling else "")
-        + (f", drawn {cfg.supersampling}x larger and averaged (--supersampling)" if cfg.supersampling > 1 else "")
+        + (f", drawn {supersampling}x larger and averaged" if (supersampling := stages.supersampling) > 1 else "")
         + f"; {steps}. "
         f"Device: {cfg.device}, {cfg.threads} threads."
     )
@@ -452,7 +439,7 @@ def main(cfg: LearningBenchmarkConfig) -> None:
     stages = Stages(cfg)
     stages.collect("train", cfg.episodes_per_task, cfg.collect_seed, cfg.action_noise)
     stages.collect("held_out", cfg.held_out_episodes_per_task, cfg.collect_seed + HELD_OUT_SEED_OFFSET)
-    if "diffusion" in cfg.policies and cfg.goal_is_target_only:
+    if "diffusion" in cfg.policies and not cfg.goal_state:
         for name in ("train", "held_out"):
             stages.frames_only(name)
     runs = [(policy, seed) for seed in cfg.seeds for policy in cfg.policies]

@@ -48,7 +48,7 @@ from lerobot.utils.random_utils import set_seed
 from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
 from lerobot_skilldiffuser.envs.mt10_env import GOAL_KEY
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
-from lerobot_skilldiffuser.envs.mt10_tasks import MAX_EPISODE_STEPS, instruction
+from lerobot_skilldiffuser.envs.mt10_tasks import MAX_EPISODE_STEPS, default_supersampling, instruction
 
 EVAL_SEED = 100_000  # bench_learning.py's first evaluation seed (lerobot-eval --seed)
 HAND_MOTION = slice(0, 3)  # the xyz part of a Meta-World action; the 4th is the gripper
@@ -68,9 +68,10 @@ class ProbeConfig:
     checkpoint: Path | None = None
     task: str = "reach-v3"
     image_size: int = 32
-    # The rendering the policy was trained on (`skilldiffuser-convert mt10 --multisampling/--supersampling`).
+    # The rendering the policy was trained on (`skilldiffuser-convert mt10 --multisampling/--supersampling`);
+    # unset supersampling: the converter's default (4 at 32 px).
     multisampling: bool = False
-    supersampling: int = 1
+    supersampling: int | None = None
     episodes: int = 10
     # A converted MT10 dataset: roll out from its own episodes' seeds of `task` instead of the eval seeds.
     training_data: Path | None = None
@@ -88,7 +89,9 @@ class ProbeConfig:
             raise ValueError("Give the policy to probe: --checkpoint=RUN/checkpoints/last/pretrained_model")
         if self.task not in TASK_POLICY_MAPPING:
             raise ValueError(f"No scripted expert for task {self.task!r}; metaworld has one for each v3 task.")
-        if min(self.episodes, self.image_size, self.supersampling) < 1 or not 1 <= self.max_steps <= MAX_EPISODE_STEPS:
+        if self.supersampling is None and self.image_size > 0:
+            self.supersampling = default_supersampling(self.image_size)
+        if min(self.episodes, self.image_size, self.supersampling or 0) < 1 or not 1 <= self.max_steps <= MAX_EPISODE_STEPS:
             raise ValueError(
                 f"--episodes, --image_size and --supersampling must be positive, --max_steps in [1, {MAX_EPISODE_STEPS}]."
             )
@@ -230,7 +233,9 @@ def policy_actor(checkpoint: Path, task: str, image_size: int) -> tuple[Actor, C
     config.device = "cpu"
     policy = get_policy_class(config.type).from_pretrained(checkpoint, config=config).eval()
     preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(checkpoint))
-    reads_goal = OBS_ENV_STATE in config.input_features  # trained on `--goal_state=true` data
+    # SkillDiffuser says what it reads (not the goal its estimator learned); other policies read every input feature.
+    read_keys = getattr(config, "observation_keys", config.input_features)
+    reads_goal = OBS_ENV_STATE in read_keys
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(
         MT10EnvConfig(task=task, image_size=image_size, goal_state=reads_goal), config
     )

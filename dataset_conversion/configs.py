@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from lerobot_skilldiffuser.envs.mt10_tasks import Instructions
+from lerobot_skilldiffuser.envs.mt10_tasks import Instructions, default_supersampling
 
 # Type aliases, not inline `Literal[...]`: draccus only finds a field's help comment when the
 # annotation has no quotes in it.
@@ -140,9 +140,11 @@ class Mt10ConvertConfig:
     # Std of Gaussian noise added to every action the env executes (0: none); the dataset records the
     # expert's own action, so the demos also show how to come back to the expert's path (DART).
     action_noise: float = 0.0
-    # Also record `observation.environment_state`: the task's goal position (x, y, z), which Meta-World's
+    # Record `observation.environment_state`: the task's goal position (x, y, z), which Meta-World's
     # observation carries and the frames show only as a 2 cm marker (0-1 pixel at 32 px) or not at all.
-    goal_state: bool = False
+    # configs/mt10_cpu.json learns to estimate it from the first frame (its training target only); a
+    # policy that reads it as an input needs `lerobot-eval --env.goal_state=true`. false: frames and agent_pos only.
+    goal_state: bool = True
     # Render without shadows and multisampling: several times faster on a CPU renderer.
     fast_rendering: bool = True
     # With --fast_rendering, keep the scene's 4x multisampling: without it the goal marker, smaller
@@ -150,8 +152,9 @@ class Mt10ConvertConfig:
     multisampling: bool = False
     # Draw every frame at this many times --image_size and average each block into a pixel (1: off):
     # the goal marker then shades its pixels by how much of them it covers; 4 renders 128 px frames
-    # for 32 px data, faster than --multisampling at 32 px.
-    supersampling: int = 1
+    # for 32 px data, faster than --multisampling at 32 px. Unset: the largest factor that keeps the
+    # drawn frames within 128 px (4 at 32 px, 1 from 65 px on), what `--env.type=mt10` does by default.
+    supersampling: int | None = None
     # Store frames as AV1 videos (smaller, lossy) instead of lossless PNG frames in the parquet files.
     use_videos: bool = False
     # zlib level of the PNG frames (0-9; without --use_videos), as for `lorel`.
@@ -171,6 +174,8 @@ class Mt10ConvertConfig:
         _check_repo_id(self.repo_id)
         _check_positive("episodes_per_task", self.episodes_per_task)
         _check_positive("image_size", self.image_size)
+        if self.supersampling is None:
+            self.supersampling = default_supersampling(self.image_size)
         _check_positive("supersampling", self.supersampling)
         _check_positive("workers", self.workers)
         _check_positive("part_episodes", self.part_episodes)

@@ -4,7 +4,7 @@ Each episode is one rollout of metaworld's scripted expert, observed as lerobot'
 observes it (see lerobot_skilldiffuser/envs/mt10_rendering.py), up to and including the action that solved the task:
     observation.image   (S, S, 3) uint8, camera corner2, S = --image_size
     observation.state   (4,) float32, agent_pos: hand x, y, z, gripper opening
-    observation.environment_state   (3,) float32, the task's goal x, y, z (with --goal_state only)
+    observation.environment_state   (3,) float32, the task's goal x, y, z (not with --goal_state=false)
     action              (4,) float32 in [-1, 1]: hand dx, dy, dz, gripper (+1 closes)
     task                the task's instruction, from --instructions
 """
@@ -293,7 +293,9 @@ def _goal_note(cfg: Mt10ConvertConfig) -> str:
         return ""
     return (
         " `observation.environment_state` is the task's goal position (x, y, z; Meta-World's observation[36:39]), "
-        "which `lerobot-eval --env.type=mt10 --env.goal_state=true` observes too."
+        "which `lerobot-eval --env.type=mt10 --env.goal_state=true` observes too. SkillDiffuser's "
+        "configs/mt10_cpu.json learns to estimate it from the first frame and reads only frames at evaluation; "
+        "a policy that reads it as an input needs `--env.goal_state=true`."
     )
 
 

@@ -83,8 +83,9 @@ class SkillDiffuserConfig(PreTrainedConfig):
         use_state: Add a linear embedding of `observation.state` to the image embedding. The
             paper plans from images only.
         use_env_state: Add a linear embedding of `observation.environment_state` as well (for
-            MT10, the task's goal position: `skilldiffuser-convert mt10 --goal_state=true`,
-            `--env.goal_state=true`), a fact the frames hide. Off in the paper's setups.
+            MT10, the task's goal position, which `skilldiffuser-convert mt10` records and
+            `--env.goal_state=true` observes), a fact the frames hide. Off in the paper's setups;
+            on, estimated, in configs/mt10_cpu.json.
         estimate_env_state: With `use_env_state`, embed an estimate of that state instead of the
             observed one: a separate image encoder with a linear head (`EnvStateEstimator`) reads
             it from the episode's first frame (needs `condition_on_episode_start`), trained on the
@@ -166,7 +167,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
             asks the encoder to show it. Training only: actions still come from the plan.
         goal_readout_loss_weight: Weight of an auxiliary loss (0: off, as in the paper): a linear
             read-out predicts the (normalized) `observation.environment_state` of the data from
-            each planned latent state. For MT10 converted with `--goal_state=true` that is the
+            each planned latent state. For MT10 (`skilldiffuser-convert mt10` records it) that is the
             task's goal, which the frames show only as a marker of a pixel or less; the loss asks
             the encoder to put it into the latents the planner plans over. Training only: the
             policy does not read the feature (unless `use_env_state`), so its envs need not
@@ -459,13 +460,14 @@ class SkillDiffuserConfig(PreTrainedConfig):
             raise ValueError("`use_state=true` needs an `observation.state` input feature, and there is none.")
         if self.use_env_state and self.env_state_feature is None:
             raise ValueError(
-                "`use_env_state=true` needs an `observation.environment_state` input feature, and there is none "
-                "(MT10: convert with `--goal_state=true`)."
+                "`use_env_state=true` needs an `observation.environment_state` feature in the data (with "
+                "`estimate_env_state`, as the estimator's target), and there is none (MT10: `skilldiffuser-convert "
+                "mt10` records the goal unless `--goal_state=false`)."
             )
         if self.goal_readout_loss_weight > 0 and self.env_state_feature is None:
             raise ValueError(
                 "`goal_readout_loss_weight` > 0 needs an `observation.environment_state` feature in the data, "
-                "and there is none (MT10: convert with `--goal_state=true`)."
+                "and there is none (MT10: `skilldiffuser-convert mt10` records the goal unless `--goal_state=false`)."
             )
         for key, feature in self.image_features.items():
             if len(feature.shape) != 3:

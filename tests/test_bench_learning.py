@@ -104,7 +104,9 @@ def test_goal_state_reaches_the_data_the_policy_and_the_env(bench, tmp_path, mon
     stages.evaluate("diffusion", seed=0)
     train, held_out, train_skilldiffuser, train_diffusion, evaluate = commands
     assert "--goal_state=true" in train and "--goal_state=true" in held_out
-    assert "--policy.use_env_state=true" in train_skilldiffuser
+    # SkillDiffuser embeds the observed goal instead of estimating it from the first frame.
+    assert set(bench.OBSERVED_GOAL_FLAGS) <= set(train_skilldiffuser)
+    assert "--policy.estimate_env_state=false" in train_skilldiffuser
     assert not any("use_env_state" in flag for flag in train_diffusion)  # it reads every dataset feature
     assert "--env.goal_state=true" in evaluate
 
@@ -120,9 +122,9 @@ def test_goal_readout_records_the_goal_for_skilldiffusers_training_only(bench, t
     collect, train, evaluate = commands
     assert "--goal_state=true" in collect  # the target is recorded
     assert "--policy.goal_readout_loss_weight=0.5" in train
-    assert not any("use_env_state" in flag for flag in train)  # but not read
+    assert not any("use_env_state" in flag for flag in train)  # the config's estimate, not the goal itself
     assert "--env.goal_state=false" in evaluate  # nor observed
-    with pytest.raises(ValueError, match="--goal_readout and --estimate_goal need --goal_state=false"):
+    with pytest.raises(ValueError, match="--goal_readout needs --goal_state=false"):
         bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_readout=0.5, goal_state=True)
     with pytest.raises(ValueError, match="--goal_readout must be 0 or more"):
         bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_readout=-1.0, policies=["skilldiffuser"])
@@ -131,7 +133,7 @@ def test_goal_readout_records_the_goal_for_skilldiffusers_training_only(bench, t
 def test_multisampling_and_supersampling_reach_the_data_and_the_env(bench, tmp_path, monkeypatch):
     commands = []
     monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
-    for multisampling, supersampling in ((False, 1), (True, 3)):
+    for multisampling, supersampling in ((False, None), (True, 3)):
         config = bench.LearningBenchmarkConfig(
             output_dir=tmp_path, multisampling=multisampling, supersampling=supersampling
         )
@@ -140,31 +142,28 @@ def test_multisampling_and_supersampling_reach_the_data_and_the_env(bench, tmp_p
         stages.evaluate("skilldiffuser", seed=0)
     collect_off, evaluate_off, collect_on, evaluate_on = commands
     assert "--multisampling=false" in collect_off and "--env.multisampling=false" in evaluate_off
-    assert "--supersampling=1" in collect_off and "--env.supersampling=1" in evaluate_off
+    # Unset, the converter and the env draw at their own default, the same for both.
+    assert not any("supersampling" in flag for flag in collect_off + evaluate_off)
     assert "--multisampling=true" in collect_on and "--env.multisampling=true" in evaluate_on
     assert "--supersampling=3" in collect_on and "--env.supersampling=3" in evaluate_on
     with pytest.raises(ValueError, match="--supersampling must be at least 1"):
         bench.LearningBenchmarkConfig(output_dir=tmp_path, supersampling=0)
 
 
-def test_estimate_goal_records_the_goal_and_trains_skilldiffusers_estimator(bench, tmp_path, monkeypatch):
+def test_by_default_the_goal_is_recorded_for_the_configs_estimator_and_never_observed(bench, tmp_path, monkeypatch):
     commands = []
     monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
-    config = bench.LearningBenchmarkConfig(output_dir=tmp_path, estimate_goal=True, policies=["skilldiffuser"])
-    stages = bench.Stages(config)
+    stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, policies=["skilldiffuser"]))
     stages.collect("train", episodes=2, seed=0)
     stages.train("skilldiffuser", seed=0)
     stages.evaluate("skilldiffuser", seed=0)
     collect, train, evaluate = commands
     assert "--goal_state=true" in collect  # the estimator's target is recorded
-    assert {"--policy.use_env_state=true", "--policy.estimate_env_state=true",
-            "--policy.condition_on_episode_start=true"} <= set(train)
+    assert not any("env_state" in flag for flag in train)  # configs/mt10_cpu.json's estimator, as committed
     assert "--env.goal_state=false" in evaluate  # but never observed
-    with pytest.raises(ValueError, match="--goal_readout and --estimate_goal need --goal_state=false"):
-        bench.LearningBenchmarkConfig(output_dir=tmp_path, estimate_goal=True, goal_state=True)
 
 
-@pytest.mark.parametrize("overrides", [{"estimate_goal": True}, {"goal_readout": 0.5}, {"goal_state": True}])
+@pytest.mark.parametrize("overrides", [{}, {"goal_readout": 0.5}, {"goal_state": True}])
 def test_lerobot_diffusion_never_reads_a_goal_it_is_not_given(bench, tmp_path, monkeypatch, overrides):
     commands = []
     monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)

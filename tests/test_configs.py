@@ -6,13 +6,19 @@ from pathlib import Path
 
 import pytest
 
-from tiny_setup import LEROBOT_TRAIN, run_command
+from tiny_setup import LEROBOT_TRAIN, make_tiny_dataset, run_command
 
 CONFIGS = Path(__file__).parent.parent / "configs"
 
 
+@pytest.fixture(scope="module")
+def dataset_with_goal(tmp_path_factory):
+    """Tiny data recording an environment state, as `skilldiffuser-convert mt10` records the goal by default."""
+    return make_tiny_dataset(tmp_path_factory.mktemp("goal") / "dataset", env_state_dim=3)
+
+
 @pytest.mark.parametrize("name", ["lorel_sawyer", "mt10", "mt10_cpu", "lorel_cpu"])
-def test_skilldiffuser_config_trains_two_steps(name, trained, text_encoder, tmp_path):
+def test_skilldiffuser_config_trains_two_steps(name, dataset_with_goal, text_encoder, tmp_path):
     config_path = CONFIGS / f"{name}.json"
     paper = json.loads(config_path.read_text())
     output_dir = tmp_path / "train"
@@ -21,7 +27,7 @@ def test_skilldiffuser_config_trains_two_steps(name, trained, text_encoder, tmp_
             LEROBOT_TRAIN,
             f"--config_path={config_path}",
             "--dataset.repo_id=local/tiny",
-            f"--dataset.root={trained['dataset']}",
+            f"--dataset.root={dataset_with_goal}",
             f"--output_dir={output_dir}",
             "--steps=2",
             "--save_freq=2",

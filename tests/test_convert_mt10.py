@@ -20,6 +20,7 @@ from dataset_conversion.mt10 import TaskTally, card_description
 from dataset_conversion.mt10_rollout import rollout_seed, run_expert
 from dataset_conversion.output import REPORT_FILE
 from dataset_conversion.parts import PARTS_DIR, work_dir_of
+from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
 from lerobot_skilldiffuser.envs.mt10_tasks import FPS, MAX_EPISODE_STEPS, MT10_TASKS, PAPER_INSTRUCTIONS, instruction
 
@@ -27,6 +28,7 @@ REPO_ID = "test/mt10"
 TASKS = ("reach-v3", "drawer-close-v3")  # their experts succeed in under 100 steps
 EPISODES_PER_TASK = 2
 IMAGE_SIZE = 32
+SUPERSAMPLING = 4  # the converter's default at 32 px
 SEED = 3
 MAX_STEPS = 200
 
@@ -95,7 +97,7 @@ def test_mt10_episodes_succeed_and_replay_from_their_seeds(mt10_root):
     report = json.loads((mt10_root / REPORT_FILE).read_text())
     assert [report["tasks"][task]["success_rate"] for task in TASKS] == [1.0, 1.0]
     for task in TASKS:
-        env = make_env(task, IMAGE_SIZE)
+        env = make_env(task, IMAGE_SIZE, supersampling=SUPERSAMPLING)
         for episode, entry in enumerate(report["episodes"]):
             if entry["task"] != task:
                 continue
@@ -117,7 +119,7 @@ def test_mt10_episodes_do_not_depend_on_the_worker_count(mt10_root):
     # gives the episode that the pool of 2 workers wrote.
     dataset = LeRobotDataset(REPO_ID, root=mt10_root)
     task, slot = TASKS[1], 1
-    env = make_env(task, IMAGE_SIZE)
+    env = make_env(task, IMAGE_SIZE, supersampling=SUPERSAMPLING)
     seed = rollout_seed(SEED, MT10_TASKS.index(task), slot, attempt=0)
     rerun = run_expert(env, TASK_POLICY_MAPPING[task](), seed, MAX_STEPS)
     env.close()
@@ -148,9 +150,9 @@ def test_action_noise_moves_the_env_off_the_expert_path_and_records_the_experts_
     assert np.array_equal(noisy.states, again.states)  # the noise is drawn from the episode's seed
 
 
-def test_goal_state_records_each_episodes_goal_at_every_frame(mt10_root, tmp_path):
+def test_goal_state_records_each_episodes_goal_at_every_frame(tmp_path):
     root = tmp_path / "goal"
-    assert main([*mt10_args(root, "--goal_state=true"), "--tasks=reach-v3", "--episodes_per_task=1"]) == 0
+    assert main([*mt10_args(root), "--tasks=reach-v3", "--episodes_per_task=1"]) == 0  # recorded by default
     dataset = LeRobotDataset(REPO_ID, root=root)
     assert dataset.features[OBS_ENV_STATE]["names"] == ["goal_x", "goal_y", "goal_z"]
     seed = json.loads((root / REPORT_FILE).read_text())["episodes"][0]["seed"]
@@ -160,7 +162,7 @@ def test_goal_state_records_each_episodes_goal_at_every_frame(mt10_root, tmp_pat
     env.close()
     goals = np.stack([dataset[index][OBS_ENV_STATE].numpy() for index in range(len(dataset))])
     assert np.array_equal(goals, np.broadcast_to(goal, goals.shape))
-    assert OBS_ENV_STATE not in LeRobotDataset(REPO_ID, root=mt10_root).features  # off by default
+    assert OBS_ENV_STATE not in mt10.mt10_features(IMAGE_SIZE, use_videos=False, goal_state=False)
 
 
 def test_mt10_shards_aggregate_into_the_single_run_dataset(mt10_root, tmp_path):
@@ -295,7 +297,9 @@ def test_instructions_cover_the_ten_mt10_tasks():
 
 
 def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
-    cfg = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3,push-v3", image_size=64)
+    cfg = Mt10ConvertConfig(
+        repo_id=REPO_ID, root=tmp_path, tasks="reach-v3,push-v3", image_size=64, goal_state=False, supersampling=1
+    )
     tallies = {"reach-v3": TaskTally(10, 10, 10, 0), "push-v3": TaskTally(12, 9, 9, 1)}
 
     card = card_description(cfg, tallies)
@@ -308,7 +312,7 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
     noisy = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", action_noise=0.3)
     assert "Gaussian noise of std 0.3 added (`--action_noise`" in card_description(noisy, tallies)
     assert "environment_state" not in card
-    with_goal = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", goal_state=True)
+    with_goal = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3")  # the default
     assert "`observation.environment_state` is the task's goal position" in card_description(with_goal, tallies)
     multisampled = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", multisampling=True)
     assert "the shadows off (`model.vis.quality.shadowsize = 0`) and the scenes' 4x multisampling" in card_description(
@@ -317,6 +321,13 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
     supersampled = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", image_size=32, supersampling=4)
     assert "drawn at 128x128 and averaged over 4x4 blocks" in card_description(supersampled, tallies)
     assert "averaged" not in card
+
+
+@pytest.mark.parametrize(("image_size", "factor"), [(16, 8), (32, 4), (48, 2), (64, 2), (65, 1), (128, 1)])
+def test_unset_supersampling_draws_within_128_px_in_the_converter_and_the_env_alike(tmp_path, image_size, factor):
+    cfg = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", image_size=image_size)
+    assert cfg.supersampling == MT10EnvConfig(task="reach-v3", image_size=image_size).supersampling == factor
+    assert Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, image_size=image_size, supersampling=1).supersampling == 1
 
 
 @pytest.mark.parametrize(

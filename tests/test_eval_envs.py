@@ -57,14 +57,15 @@ def test_batched_evaluation_plans_for_each_mt10_env(text_encoder):
     assert not torch.allclose(first_actions[1], first_actions[2])
 
 
-@pytest.mark.parametrize("rendering", [{}, {"multisampling": True}, {"supersampling": 2}])
+@pytest.mark.parametrize("rendering", [{}, {"multisampling": True, "supersampling": 1}, {"supersampling": 2}])
 def test_mt10_env_frames_match_the_converter(rendering):
     image_size, seed = 32, 3
     env_cfg = MT10EnvConfig(task=TASK, image_size=image_size, **rendering)
     env = env_cfg.create_envs(n_envs=1)[TASK][0]
     observation, _ = env.reset(seed=seed)
     env.close()
-    reference_env = make_metaworld_env(TASK, image_size, **rendering)
+    # Unset, both supersample 32 px frames 4x (the converter's side: test_convert_mt10).
+    reference_env = make_metaworld_env(TASK, image_size, **{"supersampling": 4, **rendering})
     reference = observe(reference_env, reset_env(reference_env, seed))
     reference_env.close()
     assert observation["pixels"].shape == (1, image_size, image_size, 3)

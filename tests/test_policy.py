@@ -527,7 +527,7 @@ def test_environment_state_embedding_is_trained(text_encoder):
 
 
 def test_environment_state_without_the_feature_is_a_clear_config_error(text_encoder):
-    with pytest.raises(ValueError, match="--goal_state=true"):
+    with pytest.raises(ValueError, match="records the goal unless `--goal_state=false`"):
         tiny_config(text_encoder, use_env_state=True).validate_features()
 
 
@@ -567,7 +567,7 @@ def test_goal_readout_reads_the_environment_state_out_of_each_latent_and_trains_
 
 
 def test_goal_readout_without_the_feature_or_below_zero_is_a_clear_config_error(text_encoder):
-    with pytest.raises(ValueError, match="goal_readout_loss_weight.*--goal_state=true"):
+    with pytest.raises(ValueError, match="goal_readout_loss_weight.*unless `--goal_state=false`"):
         tiny_config(text_encoder, goal_readout_loss_weight=0.5).validate_features()
     with pytest.raises(ValueError, match="goal_readout_loss_weight` must be at least 0"):
         tiny_config(text_encoder, goal_readout_loss_weight=-0.1)

@@ -100,8 +100,10 @@ def make_tiny_dataset(
     frames: int = 10,
     with_camera: bool = True,
     tasks: tuple[str, ...] = TASKS,
+    env_state_dim: int | None = None,
 ) -> Path:
-    """A LeRobotDataset v3 with a camera (unless not `with_camera`), a state, an action and `tasks` in turn."""
+    """A LeRobotDataset v3 with a camera (unless not `with_camera`), a state, an action and `tasks` in turn;
+    with `env_state_dim`, also an `observation.environment_state`, constant over each episode (as MT10's goal)."""
     channels, height, width = IMAGE_SHAPE
     features = {
         IMAGE_KEY: {"dtype": "image", "shape": (height, width, channels), "names": ["height", "width", "channels"]},
@@ -110,15 +112,19 @@ def make_tiny_dataset(
     }
     if not with_camera:
         del features[IMAGE_KEY]
+    if env_state_dim is not None:
+        features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (env_state_dim,), "names": None}
     dataset = LeRobotDataset.create(repo_id=repo_id, fps=10, features=features, root=root, use_videos=False)
     rng = np.random.default_rng(0)
     for episode in range(episodes):
+        env_state = rng.uniform(-1, 1, env_state_dim or 0).astype(np.float32)
         for _ in range(frames):
             frame = {
                 IMAGE_KEY: rng.integers(0, 256, (height, width, channels), dtype=np.uint8),
                 "observation.state": rng.standard_normal(STATE_DIM).astype(np.float32),
                 "action": rng.uniform(-1, 1, ACTION_DIM).astype(np.float32),
                 "task": tasks[episode % len(tasks)],
+                OBS_ENV_STATE: env_state,
             }
             dataset.add_frame({key: value for key, value in frame.items() if key in features or key == "task"})
         dataset.save_episode()

@@ -10,7 +10,8 @@ Compared with lerobot's own `--env.type=metaworld`:
 - frames are `--env.image_size` pixels square (default 128, what `skilldiffuser-convert mt10`
   records) and rendered without shadows or multisampling (`--env.fast_rendering=true`), several
   times faster on a CPU (`--env.multisampling=true` keeps the multisampling and
-  `--env.supersampling=K` averages frames drawn K times larger, as the converter's options);
+  `--env.supersampling=K` averages frames drawn K times larger, by default as many times as keep them
+  within 128 px, 4x at 32 px: as the converter's options);
 - episodes last at most `--env.episode_length` steps;
 - with `--env.goal_state=true`, observations also carry `environment_state`: the task's goal
   position (Meta-World's observation[36:39]; `skilldiffuser-convert mt10 --goal_state=true` records it),
@@ -35,6 +36,7 @@ from .mt10_tasks import (
     GOAL_DIM,
     MAX_EPISODE_STEPS,
     Instructions,
+    default_supersampling,
     parse_tasks,
 )
 
@@ -57,8 +59,9 @@ class MT10EnvConfig(EnvConfig):
     fast_rendering: bool = True
     # With fast_rendering, keep the scene's 4x multisampling (as the converter's --multisampling).
     multisampling: bool = False
-    # Draw frames at this many times image_size and average them down (as the converter's --supersampling).
-    supersampling: int = 1
+    # Draw frames at this many times image_size and average them down (as the converter's --supersampling);
+    # unset: the converter's default, the largest factor that stays within SUPERSAMPLED_RENDER_SIZE (4 at 32 px).
+    supersampling: int | None = None
     # Also observe `environment_state`: the task's goal position (x, y, z), as the converter's --goal_state.
     goal_state: bool = False
     # With goal_state, add to the observed goal an offset drawn once per episode from a Gaussian of this
@@ -81,6 +84,8 @@ class MT10EnvConfig(EnvConfig):
             raise ValueError(f"`episode_length` must be in [1, {MAX_EPISODE_STEPS}]. Got {self.episode_length=}")
         if self.image_size < 1:
             raise ValueError(f"`image_size` must be positive. Got {self.image_size=}")
+        if self.supersampling is None:
+            self.supersampling = default_supersampling(self.image_size)
         if self.supersampling < 1:
             raise ValueError(f"`supersampling` must be positive. Got {self.supersampling=}")
         if self.goal_noise < 0:
