@@ -28,7 +28,7 @@ from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, PRETR
 from .eval_summary import CHART_NAME, TABLE_NAME
 
 LOG_TAIL_LINES = 40
-QUICKSTART_TRAIN_STEPS = 2000
+QUICKSTART_TRAIN_STEPS = 1600
 DEFAULT_POLICY_CONFIG = Path("configs/mt10_cpu.json")
 
 
@@ -49,8 +49,9 @@ class QuickstartConfig:
     # The lerobot-train config (relative paths are taken from the current directory: run it from
     # the repository root, as `make quickstart` does).
     policy_config: Path = DEFAULT_POLICY_CONFIG
-    # Training steps (None: the config's, 3000 in configs/mt10_cpu.json). 2000 keeps the whole run
-    # within about 15 minutes on 2 CPU cores (2000 steps took 463-670 s on such machines).
+    # Training steps (None: the config's, 3000 in configs/mt10_cpu.json). 1600 keeps the whole run
+    # within 15 minutes on 2 CPU cores with the config's goal estimator (2026-12-24: 1600 steps took
+    # 638 s and the run 13 min; 2000 steps 853 s and 16 min 40 s).
     train_steps: int | None = QUICKSTART_TRAIN_STEPS
     # Batch size (default: the config's).
     batch_size: int | None = None
