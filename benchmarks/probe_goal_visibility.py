@@ -171,7 +171,7 @@ def demo_frames(cfg: ProbeConfig) -> tuple[Tensor, Tensor]:
     instruction = json.loads(report_path.read_text())["instructions"].get(TASK)
     dataset = LeRobotDataset("local/fit_data", root=cfg.fit_data)
     if instruction not in dataset.meta.tasks.index or OBS_ENV_STATE not in dataset.features:
-        raise ValueError(f"{cfg.fit_data} holds no {TASK} episode with its goal: convert with --goal_state=true.")
+        raise ValueError(f"{cfg.fit_data} holds no {TASK} episode with its goal: convert it without --goal_state=false.")
     columns = dataset.hf_dataset.select_columns(["task_index", "frame_index"]).with_format("torch")[:]
     keep = columns["task_index"] == int(dataset.meta.tasks.loc[instruction, "task_index"])
     if cfg.fit_frames is not None:

@@ -134,8 +134,8 @@ def test_a_readout_fitted_on_the_demos_predicts_every_held_out_reset(
 def test_a_dataset_without_goals_is_refused(probe, tmp_path):
     root = tmp_path / "no_goal"
     args = ["mt10", "--repo_id=test/reach", f"--root={root}", "--tasks=reach-v3", "--episodes_per_task=1"]
-    assert convert([*args, f"--image_size={IMAGE_SIZE}", "--workers=1", "--seed=3"]) == 0
-    with pytest.raises(ValueError, match="convert with --goal_state=true"):
+    assert convert([*args, f"--image_size={IMAGE_SIZE}", "--workers=1", "--seed=3", "--goal_state=false"]) == 0
+    with pytest.raises(ValueError, match="convert it without --goal_state=false"):
         probe.demo_frames(probe.ProbeConfig(image_size=IMAGE_SIZE, checkpoint=UNUSED_CHECKPOINT, fit_data=root))
 
 
