@@ -217,3 +217,52 @@ def _ratio(information: float, entropy_sum: float) -> float:
     if np.isclose(entropy_sum, 0.0):
         return 1.0
     return float(np.clip(information / entropy_sum, 0.0, 1.0))
+
+
+@dataclass
+class SkillPhase:
+    """Where in its episodes a skill is chosen, and which instruction it serves most.
+
+    A planning point's progress is its position among its episode's planning points: 0 at the
+    first plan, 1 at the last (0 in an episode of a single plan).
+    """
+
+    skill: int
+    planning_points: int
+    mean_progress: float
+    std_progress: float
+    instruction: str  # the instruction it is chosen for most often (ties: the first alphabetically)
+    instruction_share: float  # share of its planning points that have that instruction
+
+
+def episode_progress(num_points: int) -> np.ndarray:
+    """(num_points,) positions in [0, 1] of an episode's planning points, evenly spaced."""
+    return np.linspace(0.0, 1.0, num_points) if num_points > 1 else np.zeros(num_points)
+
+
+def skill_phases(episodes: Sequence[tuple[str, Sequence[int]]]) -> list[SkillPhase]:
+    """Per skill chosen at least once, in skill order: its progress in the episodes and its instruction.
+
+    `episodes` holds one (instruction, skill at each planning point in order) pair per episode.
+    """
+    progress: dict[int, list[float]] = {}
+    instructions: dict[int, Counter] = {}
+    for instruction, skills in episodes:
+        for skill, position in zip(skills, episode_progress(len(skills)), strict=True):
+            progress.setdefault(skill, []).append(float(position))
+            instructions.setdefault(skill, Counter())[instruction] += 1
+    phases = []
+    for skill in sorted(progress):
+        positions = np.asarray(progress[skill])
+        instruction, count = min(instructions[skill].items(), key=lambda item: (-item[1], item[0]))
+        phases.append(
+            SkillPhase(
+                skill=skill,
+                planning_points=len(positions),
+                mean_progress=float(positions.mean()),
+                std_progress=float(positions.std()),
+                instruction=instruction,
+                instruction_share=count / len(positions),
+            )
+        )
+    return phases

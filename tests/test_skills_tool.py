@@ -29,12 +29,18 @@ from lerobot_skilldiffuser.interpretability.dataset_skills import (
     predict_dataset_skills,
 )
 from lerobot_skilldiffuser.interpretability.errors import SkillsToolError
-from lerobot_skilldiffuser.interpretability.plots import plot_skill_word_heatmap, save_figure, save_wordcloud
+from lerobot_skilldiffuser.interpretability.plots import (
+    plot_skill_phases,
+    plot_skill_word_heatmap,
+    save_figure,
+    save_wordcloud,
+)
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
 from lerobot_skilldiffuser.processor_skilldiffuser import make_skilldiffuser_pre_post_processors
 from lerobot_skilldiffuser.skill_statistics import (
     codebook_usage,
     skill_instruction_purity,
+    skill_phases,
     skill_word_counts,
     tokenize,
     top_words,
@@ -215,6 +221,30 @@ def test_purity_tells_shared_skills_from_instructions_split_over_skills():
     assert split.completeness < 1.0 and split.nmi < 1.0  # but "open drawer" uses two skills
 
 
+def test_skill_phases_place_each_skill_in_its_episodes_and_name_its_instruction():
+    episodes = [
+        ("open drawer", [4, 4, 1, 1, 2]),  # progress 0, 0.25, 0.5, 0.75, 1
+        ("open drawer", [4, 1, 2]),  # 0, 0.5, 1
+        ("turn faucet", [1, 3]),  # 0, 1
+        ("turn faucet", [3]),  # a single plan: progress 0
+    ]
+    phases = {phase.skill: phase for phase in skill_phases(episodes)}
+    assert list(phases) == [1, 2, 3, 4]  # chosen skills only, in order
+    assert phases[4].planning_points == 3
+    assert phases[4].mean_progress == pytest.approx(0.25 / 3) and phases[4].std_progress > 0
+    assert phases[2].mean_progress == pytest.approx(1.0) and phases[2].std_progress == pytest.approx(0.0)
+    assert phases[1].mean_progress == pytest.approx((0.5 + 0.75 + 0.5 + 0.0) / 4)
+    assert (phases[1].instruction, phases[1].instruction_share) == ("open drawer", pytest.approx(0.75))
+    assert (phases[3].instruction, phases[3].instruction_share) == ("turn faucet", 1.0)
+    assert phases[3].mean_progress == pytest.approx(0.5)
+    # One row per instruction, each skill a point at its mean progress.
+    axes = plot_skill_phases(list(phases.values())).axes[0]
+    assert [label.get_text() for label in axes.get_yticklabels()] == ["open drawer", "turn faucet"]
+    points = sorted(float(line.get_xdata()[0]) for line in axes.lines if line.get_marker() == "o")
+    assert points == pytest.approx(sorted(phase.mean_progress for phase in phases.values()))
+    assert sorted(text.get_text() for text in axes.texts) == ["1", "2", "3", "4"]
+
+
 def test_codebook_usage_matches_the_policy_codebook(checkpoint):
     _, policy, _, _ = load_policy(checkpoint["checkpoint"])
     skills = [0, 0, 1, 3, 3, 3]
@@ -335,7 +365,7 @@ def test_select_action_forces_the_skill_of_every_plan(checkpoint):
 def test_full_run_writes_every_output(full_run):
     output_dir, report = full_run["output_dir"], full_run["report"]
     used = report["codebook_usage"]["used_skills"]
-    expected = {"skills.json", "skill_word_heatmap.png", "codebook_usage.png"}
+    expected = {"skills.json", "skill_word_heatmap.png", "codebook_usage.png", "skill_phases.png"}
     expected |= {f"wordcloud_skill_{skill}.png" for skill in used}
     expected |= {f"rollout_skill_{skill}.png" for skill in used}
     assert {path.name for path in output_dir.iterdir()} == expected
@@ -383,6 +413,13 @@ def test_skills_json_validates(full_run):
     for key in ("nmi", "homogeneity", "completeness"):
         assert 0.0 <= purity[key] <= 1.0
     assert purity["num_instructions"] == len(TASKS)
+    phases = {entry["skill"]: entry for entry in report["skill_phases"]}
+    assert set(phases) == set(skills)
+    for skill, entry in phases.items():
+        assert entry["planning_points"] == skills.count(skill)
+        assert 0.0 <= entry["mean_progress"] <= 1.0 and entry["std_progress"] >= 0.0
+        served = [t for s, t in zip(skills, tasks, strict=True) if s == skill]
+        assert entry["instruction_share"] == pytest.approx(served.count(entry["instruction"]) / len(served))
 
 
 def test_rollouts_force_each_skill_and_report_the_detectors(full_run):

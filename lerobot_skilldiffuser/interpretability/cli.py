@@ -2,8 +2,9 @@
 
 Runs the skill predictor over a dataset at a rollout's planning points and writes, in
 `--output_dir`: `skills.json` (skill sequences, codebook usage, skill x word counts, top words,
-skill-instruction mutual information), `skill_word_heatmap.png`, `wordcloud_skill_<k>.png` per used
-skill and `codebook_usage.png`. With `--env.type`, it also rolls out each requested skill, forced,
+skill-instruction mutual information, where in the episodes each skill is chosen),
+`skill_word_heatmap.png`, `wordcloud_skill_<k>.png` per used skill, `codebook_usage.png` and
+`skill_phases.png`. With `--env.type`, it also rolls out each requested skill, forced,
 from a few reset states and saves `rollout_skill_<k>.png`.
 
 Examples:
@@ -46,10 +47,12 @@ from ..modeling_skilldiffuser import SkillDiffuserPolicy
 from ..skill_statistics import (
     DEFAULT_STOP_WORDS,
     CodebookUsage,
+    SkillPhase,
     SkillPurity,
     SkillWordCounts,
     codebook_usage,
     skill_instruction_purity,
+    skill_phases,
     skill_word_counts,
     top_words,
 )
@@ -65,6 +68,7 @@ POLICY_TYPE = SkillDiffuserPolicy.name
 REPORT_FILE = "skills.json"
 HEATMAP_FILE = "skill_word_heatmap.png"
 CODEBOOK_USAGE_FILE = "codebook_usage.png"
+SKILL_PHASES_FILE = "skill_phases.png"
 WORDCLOUD_FILE = "wordcloud_skill_{skill}.png"
 ROLLOUT_FILE = "rollout_skill_{skill}.png"
 ALL_SKILLS = "all"
@@ -250,12 +254,14 @@ class DatasetSkillStatistics:
     usage: CodebookUsage
     word_counts: SkillWordCounts
     purity: SkillPurity
+    phases: list[SkillPhase]
 
 
 def dataset_statistics(
     episodes: list[EpisodeSkills], num_skills: int, stop_words: list[str]
 ) -> DatasetSkillStatistics:
-    """Codebook usage, skill x word counts and skill-instruction information over all planning points."""
+    """Codebook usage, skill x word counts, skill-instruction information and the skills' places in
+    their episodes over all planning points."""
     skills = [skill for episode in episodes for skill in episode.skills]
     instructions = [episode.task for episode in episodes for _ in episode.skills]
     return DatasetSkillStatistics(
@@ -263,6 +269,7 @@ def dataset_statistics(
         usage=codebook_usage(skills, num_skills),
         word_counts=skill_word_counts(skills, instructions, num_skills, stop_words),
         purity=skill_instruction_purity(skills, instructions),
+        phases=skill_phases([(episode.task, episode.skills) for episode in episodes]),
     )
 
 
@@ -289,6 +296,7 @@ def skill_report(cfg: SkillsToolConfig, statistics: DatasetSkillStatistics) -> d
             for skill in statistics.usage.used_skills
         ],
         "skill_instruction_purity": asdict(statistics.purity),
+        "skill_phases": [asdict(phase) for phase in statistics.phases],
         "stop_words": list(cfg.stop_words),
     }
 
@@ -341,6 +349,8 @@ def _write_outputs(
     heatmap = plots.plot_skill_word_heatmap(word_counts, used, cfg.heatmap_max_words)
     plots.save_figure(heatmap, directory / HEATMAP_FILE)
     plots.save_figure(plots.plot_codebook_usage(statistics.usage), directory / CODEBOOK_USAGE_FILE)
+    used_phases = [phase for phase in statistics.phases if phase.skill in used]
+    plots.save_figure(plots.plot_skill_phases(used_phases), directory / SKILL_PHASES_FILE)
     for skill in used:
         counts = zip(word_counts.words, word_counts.counts[skill], strict=True)
         frequencies = {word: int(count) for word, count in counts if count}

@@ -1,5 +1,5 @@
 """The paper's skill figures: skill-word heat map (Fig. 5/6), word clouds (Fig. 7/8), codebook usage
-and forced-skill rollout strips (Fig. 10).
+and forced-skill rollout strips (Fig. 10); and where in the episodes each skill is chosen.
 
 Figures are built with matplotlib's object-oriented API (`Figure`, no pyplot), so no GUI backend
 or global state is involved.
@@ -11,7 +11,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from wordcloud import WordCloud
 
-from ..skill_statistics import CodebookUsage, SkillWordCounts, diagonal_order, normalize_columns
+from ..skill_statistics import CodebookUsage, SkillPhase, SkillWordCounts, diagonal_order, normalize_columns
 from .rollouts import ForcedSkillEpisode
 
 # Layout: inches per heat-map cell and per rollout frame, plus room for labels and titles.
@@ -22,6 +22,11 @@ BAR_HEIGHT_INCHES = 3.0
 STRIP_FRAME_INCHES = 1.6
 STRIP_LABEL_INCHES = 2.0
 STRIP_TITLE_INCHES = 0.8
+PHASES_WIDTH_INCHES = 9.0
+PHASES_ROW_INCHES = 0.9
+# Vertical offsets, within an instruction's row, of its skills taken in order of progress: neighbours
+# alternate between them so that the labels of skills chosen at about the same progress do not overlap.
+PHASES_ROW_OFFSETS = (-0.25, 0.0, 0.25)
 DPI = 120
 NO_WORDS = "no words outside the stop list"
 
@@ -62,6 +67,30 @@ def plot_codebook_usage(usage: CodebookUsage) -> Figure:
     axes.set_xlabel("skill")
     axes.set_ylabel("planning points")
     axes.set_title(f"{usage.codes_used} of {num_skills} skills used, perplexity {usage.perplexity:.2f}")
+    return figure
+
+
+def plot_skill_phases(phases: list[SkillPhase]) -> Figure:
+    """One row per instruction: each skill it serves most, at its mean progress in the episodes (0 at
+    the first plan, 1 at the last), with one standard deviation either side and its index as label."""
+    instructions = sorted({phase.instruction for phase in phases})
+    height = HEATMAP_MARGIN_INCHES[1] + PHASES_ROW_INCHES * len(instructions)
+    figure = Figure(figsize=(PHASES_WIDTH_INCHES, height), layout="constrained")
+    axes = figure.subplots()
+    for row, instruction in enumerate(instructions):
+        served = [phase for phase in phases if phase.instruction == instruction]
+        for rank, phase in enumerate(sorted(served, key=lambda phase: phase.mean_progress)):
+            y = row + PHASES_ROW_OFFSETS[rank % len(PHASES_ROW_OFFSETS)]
+            axes.errorbar(phase.mean_progress, y, xerr=phase.std_progress, fmt="o", color=f"C{row % 10}", capsize=3)
+            axes.annotate(
+                str(phase.skill), (phase.mean_progress, y), xytext=(0, 5), textcoords="offset points", ha="center"
+            )
+    axes.set_yticks(range(len(instructions)), instructions)
+    axes.set_ylim(-0.6, len(instructions) - 0.4)
+    axes.set_xlim(-0.05, 1.05)
+    axes.invert_yaxis()
+    axes.set_xlabel("progress in the episode (first plan 0, last plan 1)")
+    axes.set_title("where each skill is chosen, under the instruction it serves most")
     return figure
 
 
