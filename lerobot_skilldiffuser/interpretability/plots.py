@@ -27,6 +27,8 @@ PHASES_ROW_INCHES = 0.9
 # Vertical offsets, within an instruction's row, of its skills taken in order of progress: neighbours
 # alternate between them so that the labels of skills chosen at about the same progress do not overlap.
 PHASES_ROW_OFFSETS = (-0.25, 0.0, 0.25)
+PHASES_PROGRESS_MARGIN = 0.05  # room left and right of progress 0 and 1
+PHASES_LABEL_POINTS = 5  # a skill's label sits this many points above its marker
 DPI = 120
 NO_WORDS = "no words outside the stop list"
 
@@ -82,12 +84,13 @@ def plot_skill_phases(phases: list[SkillPhase]) -> Figure:
         for rank, phase in enumerate(sorted(served, key=lambda phase: phase.mean_progress)):
             y = row + PHASES_ROW_OFFSETS[rank % len(PHASES_ROW_OFFSETS)]
             axes.errorbar(phase.mean_progress, y, xerr=phase.std_progress, fmt="o", color=f"C{row % 10}", capsize=3)
+            label_at = (0, PHASES_LABEL_POINTS)
             axes.annotate(
-                str(phase.skill), (phase.mean_progress, y), xytext=(0, 5), textcoords="offset points", ha="center"
+                str(phase.skill), (phase.mean_progress, y), xytext=label_at, textcoords="offset points", ha="center"
             )
     axes.set_yticks(range(len(instructions)), instructions)
-    axes.set_ylim(-0.6, len(instructions) - 0.4)
-    axes.set_xlim(-0.05, 1.05)
+    axes.set_ylim(-0.5, len(instructions) - 0.5)  # each row one unit high, its skills within it
+    axes.set_xlim(-PHASES_PROGRESS_MARGIN, 1 + PHASES_PROGRESS_MARGIN)
     axes.invert_yaxis()
     axes.set_xlabel("progress in the episode (first plan 0, last plan 1)")
     axes.set_title("where each skill is chosen, under the instruction it serves most")
