@@ -156,10 +156,9 @@ class LearningBenchmarkConfig:
     def task_list(self) -> str:
         return self.tasks or (ITERATION_TASKS if self.size == "iteration" else HEADLINE_TASKS)
 
-    @property
-    def supersampling_flags(self) -> list[str]:
-        """The converter's and the env's `--supersampling` flag, none for their default."""
-        return [] if self.supersampling is None else [f"--supersampling={self.supersampling}"]
+    def supersampling_flags(self, prefix: str = "") -> list[str]:
+        """The converter's (`--supersampling`) or, with prefix "env.", the env's flag; none for their default."""
+        return [] if self.supersampling is None else [f"--{prefix}supersampling={self.supersampling}"]
 
     @property
     def train_steps(self) -> int | None:
@@ -226,7 +225,7 @@ class Stages:
                 f"--episodes_per_task={episodes}", f"--image_size={self.image_size}",
                 f"--workers={self.cfg.workers}", f"--seed={seed}", f"--action_noise={action_noise}",
                 "--goal_state=true", f"--multisampling={str(self.cfg.multisampling).lower()}",
-                *self.cfg.supersampling_flags, "--overwrite=true",
+                *self.cfg.supersampling_flags(), "--overwrite=true",
             ],
             root / "meta" / "info.json",
         )
@@ -293,7 +292,7 @@ class Stages:
                 "--env.type=mt10", f"--env.task={self.cfg.task_list}", f"--env.image_size={self.image_size}",
                 f"--env.goal_state={str(self.cfg.goal_state).lower()}",
                 f"--env.multisampling={str(self.cfg.multisampling).lower()}",
-                *(f"--env.{flag[2:]}" for flag in self.cfg.supersampling_flags),
+                *self.cfg.supersampling_flags("env."),
                 f"--eval.n_episodes={self.cfg.eval_episodes}", "--eval.batch_size=1",
                 f"--policy.device={self.cfg.device}", f"--seed={EVAL_SEED}", f"--output_dir={output_dir}",
             ],

@@ -14,7 +14,7 @@ Compared with lerobot's own `--env.type=metaworld`:
   within 128 px, 4x at 32 px: as the converter's options);
 - episodes last at most `--env.episode_length` steps;
 - with `--env.goal_state=true`, observations also carry `environment_state`: the task's goal
-  position (Meta-World's observation[36:39]; `skilldiffuser-convert mt10 --goal_state=true` records it),
+  position (Meta-World's observation[36:39]; `skilldiffuser-convert mt10` records it by default),
   and `--env.goal_noise=S` offsets it by a Gaussian error of S meters on each axis, drawn once per
   episode (a goal known only as precisely as a perception would estimate it).
 Frames, camera, flip and `agent_pos` are those of the converter: both build their envs in
