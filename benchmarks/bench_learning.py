@@ -314,14 +314,18 @@ class Stages:
 
 
 def load_policy(checkpoint: Path, device: str):
-    """A trained policy and its processors, as lerobot-eval loads them."""
+    """A trained policy and its processors, as lerobot-eval loads them, on the caller's torch threads
+    (not those of the config's `cpu_threads`, which lerobot-eval would use)."""
     import lerobot_policy_skilldiffuser  # noqa: F401  (registers the skilldiffuser type)
+    import torch
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     config = PreTrainedConfig.from_pretrained(checkpoint)
     config.device = device
+    threads = torch.get_num_threads()
     policy = get_policy_class(config.type).from_pretrained(checkpoint, config=config).eval()
+    torch.set_num_threads(threads)
     preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(checkpoint))
     return policy, preprocessor, postprocessor
 

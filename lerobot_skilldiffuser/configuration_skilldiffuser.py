@@ -182,6 +182,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
             action's plan quality and the skill-task mutual information (see `diagnostics`). Keep it
             a multiple of lerobot-train's `--log_freq`: its log prints 0 for these keys in the
             windows without a probe.
+        cpu_threads: Torch's intra-op threads (`torch.set_num_threads`) in a process that makes the
+            policy on the CPU (lerobot-train, lerobot-eval); None keeps torch's default, one per core.
+            lerobot-train loads data in `num_workers` processes beside them, which torch's default
+            oversubscribes on a small machine: on 2 cores a training step of `mt10_cpu.json` took
+            0.67 s with torch's default and one worker, 0.39 s with one thread and two workers.
         planner_lr / observation_encoder_lr / skill_predictor_lr / inverse_dynamics_lr: Learning
             rates of the four parameter groups (Adam). The planner's is the optimizer's own
             (`--optimizer.lr`); in the paper's code the encoder sat in the skill predictor's group.
@@ -278,6 +283,9 @@ class SkillDiffuserConfig(PreTrainedConfig):
     plan_quality_every: int = 500
     plan_quality_batch_size: int = 16
 
+    # Torch threads on the CPU (None: torch's default).
+    cpu_threads: int | None = None
+
     # Training presets.
     skill_predictor_lr: float = 1e-6
     observation_encoder_lr: float = 1e-4
@@ -292,6 +300,8 @@ class SkillDiffuserConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        if self.cpu_threads is not None and self.cpu_threads < 1:
+            raise ValueError(f"`cpu_threads` must be at least 1, or None for torch's default. Got {self.cpu_threads=}")
         if self.n_obs_steps < 1:
             raise ValueError(f"`n_obs_steps` must be at least 1. Got {self.n_obs_steps=}")
         if self.horizon < 2:

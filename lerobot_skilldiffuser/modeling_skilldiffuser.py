@@ -33,7 +33,7 @@ from .configuration_skilldiffuser import SkillDiffuserConfig
 from .diagnostics import plan_quality
 from .fast_inference import gemm_planner, resolve_precision
 from .hub import build_model_card
-from .nn_utils import evaluation_mode, make_mlp
+from .nn_utils import evaluation_mode, forward_distinct, make_mlp
 from .planner import SkillConditionedPlanner, make_noise_scheduler, make_sampler
 from .replay_memory import ReplayMemory
 from .skills import SkillCodebook, SkillPredictor
@@ -59,6 +59,8 @@ class SkillDiffuserPolicy(PreTrainedPolicy):
     def __init__(self, config: SkillDiffuserConfig, **kwargs):
         super().__init__(config)
         config.validate_features()
+        if config.cpu_threads is not None and torch.device(config.device).type == "cpu":
+            torch.set_num_threads(config.cpu_threads)
         self.config = config
         self.model = SkillDiffuserModel(config)
         self.current_skill: Tensor | None = None
@@ -348,7 +350,14 @@ class SkillDiffuserModel(nn.Module):
         self.env_state_memory.add({**frames, OBS_ENV_STATE: target})
         replayed = self.env_state_memory.sample(self.config.env_state_estimator_replay)
         replayed_target = replayed.pop(OBS_ENV_STATE)  # (replay, env_dim)
-        estimates = torch.cat([estimate, self.env_state_estimator(replayed)])  # (B + replay, env_dim)
+        # Drawn with replacement from a few hundred episodes, the replayed frames repeat: each distinct one
+        # goes through the estimator once (the same loss and gradients), unless a random shift makes the
+        # repeats differ.
+        if self.config.image_random_shift == 0:
+            replayed_estimates = forward_distinct(self.env_state_estimator, replayed)  # (replay, env_dim)
+        else:
+            replayed_estimates = self.env_state_estimator(replayed)
+        estimates = torch.cat([estimate, replayed_estimates])  # (B + replay, env_dim)
         return F.mse_loss(estimates, torch.cat([target, replayed_target]))
 
     def compute_loss(self, batch: dict) -> tuple[Tensor, dict[str, float]]:

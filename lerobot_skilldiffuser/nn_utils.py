@@ -3,7 +3,8 @@
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from torch import nn
+import torch
+from torch import Tensor, nn
 
 
 def make_mlp(dims: list[int]) -> nn.Sequential:
@@ -25,3 +26,20 @@ def evaluation_mode(module: nn.Module) -> Iterator[nn.Module]:
         yield module
     finally:
         module.train(was_training)
+
+
+def forward_distinct(network: nn.Module, inputs: dict[str, Tensor]) -> Tensor:
+    """`network(inputs)` (N, ...) for inputs of N rows (N, ...) per key, run once per distinct row.
+
+    Rows equal in every key get the same output, gathered from one forward; its backward sums their
+    gradients, so loss and gradients are those of the full forward. For deterministic networks only
+    (no dropout, no per-row random augmentation).
+    """
+    keys = list(inputs)
+    rows = len(inputs[keys[0]])
+    flat = torch.cat([inputs[key].reshape(rows, -1) for key in keys], dim=1)  # (N, sum of widths)
+    distinct, inverse = torch.unique(flat, dim=0, return_inverse=True)  # (U, sum of widths), (N,)
+    widths = [inputs[key][0].numel() for key in keys]
+    columns = torch.split(distinct, widths, dim=1)
+    distinct_inputs = {key: part.reshape(-1, *inputs[key].shape[1:]) for key, part in zip(keys, columns, strict=True)}
+    return network(distinct_inputs)[inverse]

@@ -94,7 +94,9 @@ def test_replay_trains_the_estimator_on_remembered_first_frames_too(text_encoder
     assert len(model.env_state_memory) == 2 * BATCH  # the first batch's frames overwritten by the third's
     current, replayed = estimator_inputs[-2:]  # the batch's own first frames, then the replayed ones
     torch.testing.assert_close(current[IMAGE_KEY], batches[-1][IMAGE_KEY][:, 0])
-    assert replayed[IMAGE_KEY].shape == (6, *batches[-1][IMAGE_KEY].shape[2:])
+    # 6 frames drawn with replacement, each distinct one estimated once
+    assert 1 <= len(replayed[IMAGE_KEY]) <= 6 and replayed[IMAGE_KEY].shape[1:] == batches[-1][IMAGE_KEY].shape[2:]
+    assert len(torch.unique(replayed[IMAGE_KEY].flatten(1), dim=0)) == len(replayed[IMAGE_KEY])
     remembered = torch.cat([batch[IMAGE_KEY][:, 0] for batch in batches[1:]])  # (2 * BATCH, C, h, w)
     for frame in replayed[IMAGE_KEY]:
         assert any(torch.equal(frame, other) for other in remembered)

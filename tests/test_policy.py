@@ -619,11 +619,25 @@ def test_wrong_number_of_frames_is_a_clear_error(policy):
         ({"image_random_shift": -1}, "image_random_shift"),
         ({"image_random_shift": 8}, "image_random_shift"),
         ({"behavior_cloning_loss_weight": -0.1}, "behavior_cloning_loss_weight"),
+        ({"cpu_threads": 0}, "cpu_threads"),
     ],
 )
 def test_config_rejects_inconsistent_values(text_encoder, overrides, message):
     with pytest.raises(ValueError, match=message):
         tiny_config(text_encoder, **overrides)
+
+
+def test_cpu_threads_sets_torchs_threads_when_the_policy_is_made_on_the_cpu(text_encoder):
+    default = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            SkillDiffuserPolicy(tiny_config(text_encoder, cpu_threads=threads))
+            assert torch.get_num_threads() == threads
+        torch.set_num_threads(default)
+        SkillDiffuserPolicy(tiny_config(text_encoder))  # None: torch's default stays
+        assert torch.get_num_threads() == default
+    finally:
+        torch.set_num_threads(default)
 
 
 def test_resnet_backbone_trains_from_scratch(text_encoder):
