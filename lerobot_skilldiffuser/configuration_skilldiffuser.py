@@ -186,7 +186,8 @@ class SkillDiffuserConfig(PreTrainedConfig):
             policy on the CPU (lerobot-train, lerobot-eval); None keeps torch's default, one per core.
             lerobot-train loads data in `num_workers` processes beside them, which torch's default
             oversubscribes on a small machine: on 2 cores a training step of `mt10_cpu.json` took
-            0.67 s with torch's default and one worker, 0.39 s with one thread and two workers.
+            0.67 s with torch's default and one worker, 0.39 s with one thread and two workers. A checkpoint
+            keeps it: `--policy.cpu_threads=null` gives torch's default back, e.g. to lerobot-eval elsewhere.
         planner_lr / observation_encoder_lr / skill_predictor_lr / inverse_dynamics_lr: Learning
             rates of the four parameter groups (Adam). The planner's is the optimizer's own
             (`--optimizer.lr`); in the paper's code the encoder sat in the skill predictor's group.
