@@ -62,7 +62,8 @@ class LorelConvEncoder(nn.Module):
     def forward(self, images: Tensor) -> Tensor:
         """(N, C, S, S) in [0, 1] -> (N, hidden_dim)."""
         # Channels-last frames take oneDNN's faster kernels for these small convs: forward and backward of
-        # 480 frames at 32 px, one CPU thread, 0.15 -> 0.12 s. Only the memory layout changes, not the values.
+        # 480 frames at 32 px, one CPU thread, 0.15 -> 0.12 s. Only the memory layout changes: the values
+        # are the same up to float rounding.
         features = self.convs(images.contiguous(memory_format=torch.channels_last))
         return self.mlp(self.readout(features))
 
