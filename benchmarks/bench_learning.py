@@ -1,11 +1,12 @@
 """The learning benchmark: does SkillDiffuser learn MT10, and does it match lerobot's diffusion policy?
 
-    python benchmarks/bench_learning.py                          # iteration: 3 tasks, about 64 min on 2 CPU cores
+    python benchmarks/bench_learning.py                          # iteration: 3 tasks, about an hour on 2 CPU cores
     python benchmarks/bench_learning.py --size=headline --seeds=[0,1]   # the ten MT10 tasks (hours)
     python benchmarks/bench_learning.py --device=cuda --paper_size=true # on a GPU, paper-size SkillDiffuser
 
 Everything goes through the real console scripts, in this order, each timed:
-1. `skilldiffuser-convert mt10`: scripted-expert demos of the benchmark's tasks (the training set)
+1. `skilldiffuser-convert mt10`: scripted-expert demos of the benchmark's tasks (the training set: 60
+   episodes per task at the iteration size, 30 at the headline size, `DEFAULT_EPISODES_PER_TASK`)
    and a few more episodes from another seed (held out, for the offline plan quality). The data record
    the goal, SkillDiffuser's training target (configs/mt10_cpu.json estimates it from the first frame);
    unless both policies observe it (`--goal_state`), `lerobot-edit-dataset` copies both sets without it
@@ -52,6 +53,11 @@ HEADLINE_TASKS = "mt10"
 # The headline size trains every policy this many steps instead of its config's 3000: ten tasks'
 # data in 3000 steps gave SkillDiffuser 38.5 +- 6.4% over 2 seeds, 6000 steps 53.0 +- 0.7% (README).
 HEADLINE_STEPS = 6000
+# Scripted-expert training episodes per task of each size. The iteration size collects 60: reach's goal
+# is estimated from the first frame by an encoder that learns from one goal per reach episode, and 30
+# goals place new ones to 6-7 cm, where reach succeeds within 5 cm: 79.2 +- 2.2% over 4 seeds with 30,
+# 85.0 +- 4.7% over 2 with 60 (README). The headline size keeps the 30 its numbers were measured with.
+DEFAULT_EPISODES_PER_TASK = {"iteration": 60, "headline": 30}
 POLICY_CONFIGS = {
     "skilldiffuser": REPO_ROOT / "configs" / "mt10_cpu.json",
     "diffusion": REPO_ROOT / "configs" / "mt10_cpu_diffusion.json",
@@ -81,8 +87,9 @@ class LearningBenchmarkConfig:
     seeds: list[int] = field(default_factory=lambda: [0])
     policies: list[str] = field(default_factory=lambda: ["skilldiffuser", "diffusion"])
     output_dir: Path = Path("outputs/bench_learning")
-    # Scripted-expert episodes per task in the training set, and in the held-out set.
-    episodes_per_task: int = 30
+    # Scripted-expert episodes per task in the training set (None: DEFAULT_EPISODES_PER_TASK of the
+    # size), and in the held-out set.
+    episodes_per_task: int | None = None
     held_out_episodes_per_task: int = 5
     collect_seed: int = 123
     # `skilldiffuser-convert mt10 --action_noise` of the training set (DART: noise on the executed
@@ -137,6 +144,8 @@ class LearningBenchmarkConfig:
         unknown = [p for p in self.policies if p not in POLICY_CONFIGS]
         if unknown:
             raise ValueError(f"unknown --policies {unknown}; choose from {sorted(POLICY_CONFIGS)}")
+        if self.episodes_per_task is not None and self.episodes_per_task < 1:
+            raise ValueError(f"--episodes_per_task must be at least 1. Got {self.episodes_per_task}")
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"--steps must be at least 1. Got {self.steps}")
         if self.image_size is not None and self.image_size < 1:
@@ -159,6 +168,10 @@ class LearningBenchmarkConfig:
     def supersampling_flags(self, prefix: str = "") -> list[str]:
         """The converter's (`--supersampling`) or, with prefix "env.", the env's flag; none for their default."""
         return [] if self.supersampling is None else [f"--{prefix}supersampling={self.supersampling}"]
+
+    @property
+    def train_episodes_per_task(self) -> int:
+        return DEFAULT_EPISODES_PER_TASK[self.size] if self.episodes_per_task is None else self.episodes_per_task
 
     @property
     def train_steps(self) -> int | None:
@@ -405,7 +418,7 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
     lines.append("")
     lines.append(
         f"Success in % ({cfg.eval_episodes} episodes per task and seed, seeds {cfg.seeds}: {episodes} episodes per "
-        f"task and policy; mean ± standard deviation over seeds). Training data: {cfg.episodes_per_task} "
+        f"task and policy; mean ± standard deviation over seeds). Training data: {cfg.train_episodes_per_task} "
         f"scripted-expert episodes per task at {stages.image_size} px"
         + (f" (executed with action noise {cfg.action_noise})" if cfg.action_noise else "")
         + (", with the task's goal position observed (--goal_state)" if cfg.goal_state else "")
@@ -440,7 +453,7 @@ def report_per_task(measured: dict) -> str:
 def main(cfg: LearningBenchmarkConfig) -> None:
     start = time.perf_counter()
     stages = Stages(cfg)
-    stages.collect("train", cfg.episodes_per_task, cfg.collect_seed, cfg.action_noise)
+    stages.collect("train", cfg.train_episodes_per_task, cfg.collect_seed, cfg.action_noise)
     stages.collect("held_out", cfg.held_out_episodes_per_task, cfg.collect_seed + HELD_OUT_SEED_OFFSET)
     if "diffusion" in cfg.policies and not cfg.goal_state:
         for name in ("train", "held_out"):

@@ -1,4 +1,4 @@
-"""The learning benchmark's settings: its sizes' training steps, its checks and the commands it runs.
+"""The learning benchmark's settings: its sizes' training episodes and steps, its checks and the commands it runs.
 
 The benchmark itself trains for an hour; these tests only build its commands (nothing is run).
 """
@@ -24,12 +24,20 @@ def test_sizes_train_their_steps(bench):
     assert bench.LearningBenchmarkConfig(steps=10).train_steps == 10
 
 
+def test_sizes_collect_their_episodes(bench):
+    # The iteration size's 60 reach goals for the estimator; the headline keeps the 30 it was measured with.
+    assert bench.LearningBenchmarkConfig().train_episodes_per_task == 60
+    assert bench.LearningBenchmarkConfig(size="headline").train_episodes_per_task == 30
+    assert bench.LearningBenchmarkConfig(size="headline", episodes_per_task=7).train_episodes_per_task == 7
+
+
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
         ({"size": "huge"}, "--size"),
         ({"policies": ["act"]}, "unknown --policies"),
         ({"steps": 0}, "--steps"),
+        ({"episodes_per_task": 0}, "--episodes_per_task"),
         ({"jobs": 0}, "--jobs"),
         ({"image_size": 0}, "--image_size"),
         ({"action_noise": -0.1}, "--action_noise"),
