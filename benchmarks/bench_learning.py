@@ -56,7 +56,7 @@ HEADLINE_STEPS = 6000
 # Scripted-expert training episodes per task of each size. The iteration size collects 60: reach's goal
 # is estimated from the first frame by an encoder that learns from one goal per reach episode, and 30
 # goals place new ones to 6-7 cm, where reach succeeds within 5 cm: 79.2 +- 2.2% over 4 seeds with 30,
-# 85.0 +- 4.7% over 2 with 60 (README). The headline size keeps the 30 its numbers were measured with.
+# 85.0 +- 3.3% over 3 with 60 (README). The headline size keeps the 30 its numbers were measured with.
 DEFAULT_EPISODES_PER_TASK = {"iteration": 60, "headline": 30}
 POLICY_CONFIGS = {
     "skilldiffuser": REPO_ROOT / "configs" / "mt10_cpu.json",
