@@ -4,10 +4,12 @@ pyproject.toml) and checked here, so that an upgrade that moves one fails here a
 import inspect
 
 from lerobot.datasets import aggregate, compute_stats, io_utils
+from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.envs import configs as env_configs
 from lerobot.envs.metaworld import MetaworldEnv
 from lerobot.policies import pretrained
 
+from lerobot_skilldiffuser import column_queries
 from lerobot_skilldiffuser.envs.mt10_env import MT10Env
 
 
@@ -47,3 +49,12 @@ def test_the_running_statistics_keep_the_state_pixel_stats_fills():
     for name in ("_count", "_mean", "_mean_of_squares", "_min", "_max", "_histograms", "_bin_edges"):
         assert f"self.{name} = " in source, name
     assert "_num_quantile_bins" in source
+
+
+def test_the_dataset_reader_queries_deltas_through_the_method_column_queries_replaces():
+    # column_queries.query_by_column stands in for DatasetReader._query_hf_dataset, which get_item calls with
+    # absolute frame indices, and reads the attributes lerobot's own query reads.
+    assert "self._query_hf_dataset(query_indices)" in inspect.getsource(DatasetReader.get_item)
+    lerobot_query = inspect.getsource(column_queries.LEROBOT_QUERY)
+    for name in ("self._absolute_to_relative_idx", "self._meta.video_keys", "self.hf_dataset"):
+        assert name in lerobot_query, name

@@ -1,0 +1,84 @@
+"""lerobot 0.6.1's delta-timestamp query replaced by one that decodes only the queried column (column_queries.py)."""
+
+from importlib.metadata import version
+
+import pytest
+import torch
+from lerobot.datasets.dataset_reader import DatasetReader
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import OBS_ENV_STATE
+
+from lerobot_skilldiffuser import column_queries
+from tiny_setup import IMAGE_KEY, make_tiny_dataset
+
+FPS = 10  # make_tiny_dataset's
+FRAMES = 10
+# Windows reaching past both ends of an episode, so that some items are padded.
+OBSERVATION_OFFSETS = (-3, 0, 1, 4)
+ACTION_OFFSETS = tuple(range(6))
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory):
+    return make_tiny_dataset(tmp_path_factory.mktemp("columns") / "data", frames=FRAMES, env_state_dim=3)
+
+
+def open_dataset(root, episodes=None) -> LeRobotDataset:
+    delta = {key: [i / FPS for i in OBSERVATION_OFFSETS] for key in (IMAGE_KEY, "observation.state", OBS_ENV_STATE)}
+    delta["action"] = [i / FPS for i in ACTION_OFFSETS]
+    return LeRobotDataset("local/tiny", root=root, episodes=episodes, delta_timestamps=delta)
+
+
+def read_all(dataset, query, monkeypatch) -> list[dict]:
+    monkeypatch.setattr(DatasetReader, "_query_hf_dataset", query)
+    return [dataset[index] for index in range(len(dataset))]
+
+
+def test_importing_the_package_installs_it_on_the_lerobot_without_the_fix():
+    assert version("lerobot") in column_queries.VERSIONS_WITHOUT_THE_FIX
+    assert DatasetReader._query_hf_dataset is column_queries.query_by_column
+
+
+@pytest.mark.parametrize("episodes", [None, [1, 3]], ids=["all episodes", "a subset"])
+def test_items_are_the_same_as_with_lerobots_query(dataset_root, episodes, monkeypatch):
+    # A subset of episodes makes lerobot map absolute frame indices to rows of the filtered dataset.
+    dataset = open_dataset(dataset_root, episodes)
+    expected = read_all(dataset, column_queries.LEROBOT_QUERY, monkeypatch)
+    got = read_all(dataset, column_queries.query_by_column, monkeypatch)
+    assert len(got) == (FRAMES * (4 if episodes is None else len(episodes)))
+    assert (dataset._ensure_reader()._absolute_to_relative_idx is None) == (episodes is None)
+    assert any(item[f"{IMAGE_KEY}_is_pad"].any() for item in got)
+    assert any(item["action_is_pad"].any() for item in got)
+    for one, other in zip(expected, got, strict=True):
+        assert one.keys() == other.keys()
+        for key, value in one.items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(value, other[key]), key
+            else:
+                assert value == other[key], key
+    assert got[0][IMAGE_KEY].shape[0] == len(OBSERVATION_OFFSETS)
+    assert got[0]["action"].shape[0] == len(ACTION_OFFSETS)
+
+
+def test_each_key_is_read_through_a_one_column_view_rebuilt_with_the_dataset(dataset_root, monkeypatch):
+    dataset = open_dataset(dataset_root)
+    read_all(dataset, column_queries.query_by_column, monkeypatch)
+    reader = dataset._ensure_reader()
+    source, views = reader._column_views
+    assert source is reader.hf_dataset
+    assert {key: view.column_names for key, view in views.items()} == {
+        key: [key] for key in (IMAGE_KEY, "observation.state", OBS_ENV_STATE, "action")
+    }
+    reader.hf_dataset = reader.hf_dataset.select(range(len(reader.hf_dataset)))
+    dataset[5]
+    assert reader._column_views[0] is reader.hf_dataset
+
+
+def test_the_variable_keeps_lerobots_query(monkeypatch):
+    monkeypatch.setattr(DatasetReader, "_query_hf_dataset", DatasetReader._query_hf_dataset)
+    monkeypatch.setenv(column_queries.OPT_OUT_VARIABLE, "0")
+    assert column_queries.install() is False
+    assert DatasetReader._query_hf_dataset is column_queries.LEROBOT_QUERY
+    monkeypatch.delenv(column_queries.OPT_OUT_VARIABLE)
+    assert column_queries.install() is True
+    assert DatasetReader._query_hf_dataset is column_queries.query_by_column
