@@ -1,5 +1,9 @@
 """lerobot 0.6.1's delta-timestamp query replaced by one that decodes only the queried column (column_queries.py)."""
 
+import os
+import pickle
+import subprocess
+import sys
 from importlib.metadata import version
 
 import pytest
@@ -37,6 +41,7 @@ def read_all(dataset, query, monkeypatch) -> list[dict]:
 def test_importing_the_package_installs_it_on_the_lerobot_without_the_fix():
     assert version("lerobot") in column_queries.VERSIONS_WITHOUT_THE_FIX
     assert DatasetReader._query_hf_dataset is column_queries.query_by_column
+    assert DatasetReader.__getstate__ is column_queries.reader_state_with_views
 
 
 @pytest.mark.parametrize("episodes", [None, [1, 3]], ids=["all episodes", "a subset"])
@@ -64,21 +69,44 @@ def test_each_key_is_read_through_a_one_column_view_rebuilt_with_the_dataset(dat
     dataset = open_dataset(dataset_root)
     read_all(dataset, column_queries.query_by_column, monkeypatch)
     reader = dataset._ensure_reader()
-    source, views = reader._column_views
-    assert source is reader.hf_dataset
-    assert {key: view.column_names for key, view in views.items()} == {
+    views = reader._column_views
+    assert views.source is reader.hf_dataset
+    assert {key: view.column_names for key, view in views.by_key.items()} == {
         key: [key] for key in (IMAGE_KEY, "observation.state", OBS_ENV_STATE, "action")
     }
     reader.hf_dataset = reader.hf_dataset.select(range(len(reader.hf_dataset)))
     dataset[5]
-    assert reader._column_views[0] is reader.hf_dataset
+    assert views.source is reader.hf_dataset
+    assert pickle.loads(pickle.dumps(reader))._column_views.by_key == {}
+
+
+@pytest.mark.parametrize(("opt_out", "query_module"), [("1", "lerobot_skilldiffuser.column_queries"), ("0", "lerobot.datasets.dataset_reader")])
+def test_a_process_that_unpickles_the_dataset_installs_it_too(dataset_root, tmp_path, opt_out, query_module):
+    # lerobot-train starts its DataLoader workers with "spawn": a worker imports what the pickled dataset refers to,
+    # and lerobot-train's plugins are not among it.
+    pickled = tmp_path / "dataset.pkl"
+    pickled.write_bytes(pickle.dumps(open_dataset(dataset_root)))
+    worker = (
+        "import pickle, sys\n"
+        "from lerobot.datasets.dataset_reader import DatasetReader\n"
+        "assert 'lerobot_skilldiffuser' not in sys.modules\n"
+        f"dataset = pickle.loads(open({str(pickled)!r}, 'rb').read())\n"
+        "print(int(dataset[3]['action'].shape[0]), DatasetReader._query_hf_dataset.__module__)\n"
+    )
+    env = {**os.environ, column_queries.OPT_OUT_VARIABLE: opt_out}
+    done = subprocess.run([sys.executable, "-c", worker], capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split()[-2:] == [str(len(ACTION_OFFSETS)), query_module]
 
 
 def test_the_variable_keeps_lerobots_query(monkeypatch):
     monkeypatch.setattr(DatasetReader, "_query_hf_dataset", DatasetReader._query_hf_dataset)
+    monkeypatch.setattr(DatasetReader, "__getstate__", DatasetReader.__getstate__, raising=False)
     monkeypatch.setenv(column_queries.OPT_OUT_VARIABLE, "0")
     assert column_queries.install() is False
     assert DatasetReader._query_hf_dataset is column_queries.LEROBOT_QUERY
+    assert "__getstate__" not in vars(DatasetReader)
     monkeypatch.delenv(column_queries.OPT_OUT_VARIABLE)
     assert column_queries.install() is True
     assert DatasetReader._query_hf_dataset is column_queries.query_by_column
+    assert DatasetReader.__getstate__ is column_queries.reader_state_with_views

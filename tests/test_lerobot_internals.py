@@ -58,3 +58,6 @@ def test_the_dataset_reader_queries_deltas_through_the_method_column_queries_rep
     lerobot_query = inspect.getsource(column_queries.LEROBOT_QUERY)
     for name in ("self._absolute_to_relative_idx", "self._meta.video_keys", "self.hf_dataset"):
         assert name in lerobot_query, name
+    # install() gives DatasetReader a __getstate__: lerobot's pickles by default, with none of its own.
+    assert DatasetReader.__bases__ == (object,)
+    assert "__getstate__" not in inspect.getsource(DatasetReader)
