@@ -13,8 +13,8 @@ Everything goes through the real console scripts, in this order, each timed:
    for lerobot's diffusion policy, which reads every feature;
 2. `lerobot-train --config_path=configs/mt10_cpu.json` (SkillDiffuser) and
    `--config_path=configs/mt10_cpu_diffusion.json` (lerobot's diffusion policy, CPU-sized), on the
-   same data, with the same steps and batch size (the configs' 3000; `HEADLINE_STEPS` at the
-   headline size), once per seed;
+   same data, with the same steps and batch size (`DEFAULT_STEPS` of the size, not the configs' 3000),
+   once per seed;
 3. `lerobot-eval --env.type=mt10` on each last checkpoint, the same episode seeds for every policy;
    stages 2 and 3 of different policies and seeds run side by side (`--jobs`, 2 by default);
 4. for SkillDiffuser, `skilldiffuser-skills` (codes used, skill-instruction purity, the pictures) and
@@ -50,14 +50,19 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ITERATION_TASKS = "reach-v3,drawer-open-v3,button-press-topdown-v3"
 HEADLINE_TASKS = "mt10"
-# The headline size trains every policy this many steps instead of its config's 3000: ten tasks'
-# data in 3000 steps gave SkillDiffuser 38.5 +- 6.4% over 2 seeds, 6000 steps 53.0 +- 0.7% (README).
-HEADLINE_STEPS = 6000
+# Training steps of every policy at each size, instead of the configs' 3000. The iteration size's fit its
+# 45 minutes on 2 cores (lerobot diffusion's training is the longest stage: README, "Learning: the CPU
+# benchmark"). Ten tasks' data in 3000 steps gave SkillDiffuser 38.5 +- 6.4% over 2 seeds, 6000 steps
+# 53.0 +- 0.7% (README).
+DEFAULT_STEPS = {"iteration": 2000, "headline": 6000}
 # Scripted-expert training episodes per task of each size. The iteration size collects 60: reach's goal
 # is estimated from the first frame by an encoder that learns from one goal per reach episode, and 30
 # goals place new ones to 6-7 cm, where reach succeeds within 5 cm: 79.2 +- 2.2% over 4 seeds with 30,
 # 85.0 +- 3.3% over 3 with 60 (README). The headline size keeps the 30 its numbers were measured with.
 DEFAULT_EPISODES_PER_TASK = {"iteration": 60, "headline": 30}
+# Of the stages of the policies in `--low_priority` (10: the scheduler gives them about a tenth of
+# what a stage at 0 gets when both want a core).
+LOW_PRIORITY_NICENESS = 10
 POLICY_CONFIGS = {
     "skilldiffuser": REPO_ROOT / "configs" / "mt10_cpu.json",
     "diffusion": REPO_ROOT / "configs" / "mt10_cpu_diffusion.json",
@@ -112,8 +117,7 @@ class LearningBenchmarkConfig:
     supersampling: int | None = None
     # lerobot-eval episodes per task.
     eval_episodes: int = 20
-    # Training steps of every policy (checkpointed at the last one); None: the configs' own steps
-    # for the iteration size, HEADLINE_STEPS for the headline size.
+    # Training steps of every policy (checkpointed at the last one); None: DEFAULT_STEPS of the size.
     steps: int | None = None
     # "cpu" or "cuda".
     device: str = "cpu"
@@ -126,11 +130,16 @@ class LearningBenchmarkConfig:
     # Extra lerobot-train flags for lerobot's diffusion policy.
     diffusion_train_args: str = ""
     # Training-and-evaluation runs (one per policy and seed) that go side by side; above 1 the
-    # training wall times in the table are shared ones. A training keeps about one core busy:
-    # lerobot's data-loading worker mostly waits (data_s 0.04-0.1 s a step against updt_s 0.4-1.3 s),
-    # and an evaluation runs in one process. On 2 cores SkillDiffuser trained 0.5 s a step alone
-    # and 0.65 s beside a diffusion training (2026-12-17), so 2 jobs finish about 1.5x sooner.
+    # training wall times in the table are shared ones. A training's update runs in one process on
+    # one thread and its data loading in lerobot-train's workers (lerobot_skilldiffuser.column_queries
+    # makes it a fifth of SkillDiffuser's update, where it was more than the update); an evaluation
+    # runs in one process. So 2 jobs keep the 2 cores busy.
     jobs: int = 2
+    # Policies whose stages run at a lower CPU priority (niceness LOW_PRIORITY_NICENESS) than the others'.
+    # lerobot diffusion's training and evaluation are the run's longest chain (a training step costs it
+    # 1.5x SkillDiffuser's, its evaluation 2-3x): at equal priority the chains share the cores evenly
+    # and that one ends last, so SkillDiffuser's runs in what it leaves. []: all at equal priority.
+    low_priority: list[str] = field(default_factory=lambda: ["skilldiffuser"])
     # Torch threads (OMP_NUM_THREADS) of every stage and of the time-per-action measurement.
     threads: int = 1
     # Collection workers.
@@ -141,9 +150,10 @@ class LearningBenchmarkConfig:
     def __post_init__(self):
         if self.size not in ("iteration", "headline"):
             raise ValueError(f"--size must be 'iteration' or 'headline'. Got {self.size!r}")
-        unknown = [p for p in self.policies if p not in POLICY_CONFIGS]
-        if unknown:
-            raise ValueError(f"unknown --policies {unknown}; choose from {sorted(POLICY_CONFIGS)}")
+        for flag in ("policies", "low_priority"):
+            unknown = [p for p in getattr(self, flag) if p not in POLICY_CONFIGS]
+            if unknown:
+                raise ValueError(f"unknown --{flag} {unknown}; choose from {sorted(POLICY_CONFIGS)}")
         if self.episodes_per_task is not None and self.episodes_per_task < 1:
             raise ValueError(f"--episodes_per_task must be at least 1. Got {self.episodes_per_task}")
         if self.steps is not None and self.steps < 1:
@@ -174,20 +184,26 @@ class LearningBenchmarkConfig:
         return DEFAULT_EPISODES_PER_TASK[self.size] if self.episodes_per_task is None else self.episodes_per_task
 
     @property
-    def train_steps(self) -> int | None:
-        return self.steps if self.steps is not None or self.size == "iteration" else HEADLINE_STEPS
+    def train_steps(self) -> int:
+        return DEFAULT_STEPS[self.size] if self.steps is None else self.steps
 
     def policy_config(self, policy: str) -> Path:
         return PAPER_SIZE_CONFIGS.get(policy, POLICY_CONFIGS[policy]) if self.paper_size else POLICY_CONFIGS[policy]
 
 
-def run(argv: list[str], log_path: Path, threads: int) -> float:
-    """Run a console script, its output to `log_path`; returns its wall time in seconds."""
+def run(argv: list[str], log_path: Path, threads: int, niceness: int = 0) -> float:
+    """Run a console script `niceness` nicer than this process, its output to `log_path`; returns its wall time
+    in seconds."""
     print(f"$ {shlex.join(argv)}", flush=True)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
     start = time.perf_counter()
     with open(log_path, "w") as log:
-        returncode = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO_ROOT).returncode
+        process = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO_ROOT)
+        if niceness:
+            # Set from outside (a preexec_fn is unsafe in the threads that run the jobs), before the script's
+            # imports are done: the processes it starts later (data-loading workers) inherit it.
+            os.setpriority(os.PRIO_PROCESS, process.pid, os.getpriority(os.PRIO_PROCESS, 0) + niceness)
+        returncode = process.wait()
     seconds = time.perf_counter() - start
     if returncode != 0:
         tail = log_path.read_text(errors="replace").splitlines()[-LOG_TAIL_LINES:]
@@ -215,12 +231,15 @@ class Stages:
         self.image_size = cfg.image_size or policy_image_size(cfg.policy_config("skilldiffuser"))
         self.supersampling = cfg.supersampling or default_supersampling(self.image_size)
 
-    def _timed(self, name: str, argv: list[str], done: Path) -> None:
+    def niceness(self, policy: str) -> int:
+        return LOW_PRIORITY_NICENESS if policy in self.cfg.low_priority else 0
+
+    def _timed(self, name: str, argv: list[str], done: Path, niceness: int = 0) -> None:
         if done.exists() and name in self.timings:
             print(f"[{name}] reusing {done}", flush=True)
             return
         print(f"[{name}]", flush=True)
-        seconds = run(argv, self.root / "logs" / f"{name}.log", self.cfg.threads)
+        seconds = run(argv, self.root / "logs" / f"{name}.log", self.cfg.threads, niceness)
         with self.timings_lock:
             self.timings[name] = seconds
             self.timings_path.write_text(json.dumps(self.timings, indent=2))
@@ -283,7 +302,7 @@ class Stages:
                 str(BIN / "lerobot-train"), f"--config_path={self.cfg.policy_config(policy)}",
                 f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--output_dir={output_dir}",
                 f"--seed={seed}", f"--policy.device={self.cfg.device}",
-                *([] if steps is None else [f"--steps={steps}", f"--save_freq={steps}"]),
+                f"--steps={steps}", f"--save_freq={steps}",
                 *([f"--policy.image_size={self.image_size}"] if policy == "skilldiffuser" else []),
                 *(OBSERVED_GOAL_FLAGS if policy == "skilldiffuser" and self.cfg.goal_state else []),
                 *(
@@ -294,6 +313,7 @@ class Stages:
                 *shlex.split(getattr(self.cfg, f"{policy}_train_args")),
             ],
             self.checkpoint(policy, seed),
+            self.niceness(policy),
         )
 
     def evaluate(self, policy: str, seed: int) -> None:
@@ -310,6 +330,7 @@ class Stages:
                 f"--policy.device={self.cfg.device}", f"--seed={EVAL_SEED}", f"--output_dir={output_dir}",
             ],
             output_dir / "eval_info.json",
+            self.niceness(policy),
         )
 
     def skills(self, seed: int) -> None:
@@ -323,6 +344,7 @@ class Stages:
                 f"--policy.device={self.cfg.device}", "--overwrite=true",
             ],
             output_dir / "skills.json",
+            self.niceness("skilldiffuser"),
         )
 
 
@@ -414,7 +436,7 @@ def report(cfg: LearningBenchmarkConfig, stages: Stages, measured: dict) -> str:
         ]
         lines.append("| " + " | ".join(row) + " |")
     episodes = cfg.eval_episodes * len(cfg.seeds)
-    steps = f"{cfg.train_steps} training steps" if cfg.train_steps else "the configs' training steps"
+    steps = f"{cfg.train_steps} training steps"
     lines.append("")
     lines.append(
         f"Success in % ({cfg.eval_episodes} episodes per task and seed, seeds {cfg.seeds}: {episodes} episodes per "
@@ -463,6 +485,8 @@ def main(cfg: LearningBenchmarkConfig) -> None:
     def train_and_evaluate(policy: str, seed: int) -> None:
         stages.train(policy, seed)
         stages.evaluate(policy, seed)
+        if policy == "skilldiffuser":
+            stages.skills(seed)  # no timing in it: it may share the cores
 
     with ThreadPoolExecutor(max_workers=cfg.jobs) as pool:
         for future in [pool.submit(train_and_evaluate, *run_) for run_ in runs]:
@@ -475,7 +499,6 @@ def main(cfg: LearningBenchmarkConfig) -> None:
         timed_on = stages.policy_dataset(policy, "held_out")
         numbers = {"ms_per_action": ms_per_action(checkpoint, *timed_on, cfg.device, cfg.threads)}
         if policy == "skilldiffuser":
-            stages.skills(seed)
             quality = plan_quality_on(checkpoint, *held_out, cfg.device, cfg.plan_quality_chunks)
             skills = json.loads((stages.run_dir(policy, seed) / "skills" / "skills.json").read_text())
             numbers.update(

@@ -3,6 +3,8 @@
 The benchmark itself trains for an hour; these tests only build its commands (nothing is run).
 """
 
+import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,9 +19,16 @@ def bench():
     return load_benchmark("bench_learning")
 
 
+def record_commands(bench, monkeypatch) -> list[list[str]]:
+    """The commands the benchmark's stages run, recorded instead of run."""
+    commands = []
+    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads, niceness=0: commands.append(argv) or 1.0)
+    return commands
+
+
 def test_sizes_train_their_steps(bench):
-    assert bench.LearningBenchmarkConfig().train_steps is None  # the configs' own steps
-    assert bench.LearningBenchmarkConfig(size="headline").train_steps == bench.HEADLINE_STEPS
+    assert bench.LearningBenchmarkConfig().train_steps == bench.DEFAULT_STEPS["iteration"] == 2000
+    assert bench.LearningBenchmarkConfig(size="headline").train_steps == bench.DEFAULT_STEPS["headline"] == 6000
     assert bench.LearningBenchmarkConfig(size="headline", steps=10).train_steps == 10
     assert bench.LearningBenchmarkConfig(steps=10).train_steps == 10
 
@@ -36,6 +45,7 @@ def test_sizes_collect_their_episodes(bench):
     [
         ({"size": "huge"}, "--size"),
         ({"policies": ["act"]}, "unknown --policies"),
+        ({"low_priority": ["act"]}, "unknown --low_priority"),
         ({"steps": 0}, "--steps"),
         ({"episodes_per_task": 0}, "--episodes_per_task"),
         ({"jobs": 0}, "--jobs"),
@@ -49,8 +59,7 @@ def test_bad_settings_are_refused(bench, overrides, message):
 
 
 def test_training_command_puts_the_size_steps_before_the_users_flags(bench, tmp_path, monkeypatch):
-    commands = []
-    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    commands = record_commands(bench, monkeypatch)
     cfg = bench.LearningBenchmarkConfig(
         size="headline", output_dir=tmp_path, skilldiffuser_train_args="--steps=7 --policy.unet_dim=16"
     )
@@ -61,8 +70,32 @@ def test_training_command_puts_the_size_steps_before_the_users_flags(bench, tmp_
     assert "--seed=3" in argv
     # lerobot-train parses with draccus, which takes the last of repeated flags (checked below).
     assert argv[-2:] == ["--steps=7", "--policy.unet_dim=16"]
-    assert argv.index(f"--steps={bench.HEADLINE_STEPS}") < argv.index("--steps=7")
-    assert f"--save_freq={bench.HEADLINE_STEPS}" in argv
+    assert argv.index(f"--steps={bench.DEFAULT_STEPS["headline"]}") < argv.index("--steps=7")
+    assert f"--save_freq={bench.DEFAULT_STEPS["headline"]}" in argv
+
+
+@pytest.mark.parametrize("low_priority", [["skilldiffuser"], []])
+def test_the_low_priority_policys_stages_run_nicer(bench, tmp_path, monkeypatch, low_priority):
+    niceness = {}
+    monkeypatch.setattr(
+        bench, "run", lambda argv, log_path, threads, niceness_=0: niceness.setdefault(log_path.stem, niceness_) or 1.0
+    )
+    stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, low_priority=low_priority))
+    for policy in ("skilldiffuser", "diffusion"):
+        stages.train(policy, seed=0)
+        stages.evaluate(policy, seed=0)
+    stages.skills(seed=0)
+    low = bench.LOW_PRIORITY_NICENESS if low_priority else 0
+    assert niceness == {
+        "train_skilldiffuser_seed0": low, "eval_skilldiffuser_seed0": low, "skills_skilldiffuser_seed0": low,
+        "train_diffusion_seed0": 0, "eval_diffusion_seed0": 0,
+    }
+
+
+def test_a_stage_runs_at_its_niceness(bench, tmp_path):
+    log = tmp_path / "nice.log"
+    bench.run([sys.executable, "-c", "import os; print(os.nice(0))"], log, threads=1, niceness=7)
+    assert log.read_text().split() == [str(os.nice(0) + 7)]
 
 
 def test_draccus_takes_the_last_of_repeated_flags():
@@ -74,8 +107,7 @@ def test_draccus_takes_the_last_of_repeated_flags():
 
 
 def test_image_size_sets_the_data_the_policy_and_the_env(bench, tmp_path, monkeypatch):
-    commands = []
-    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    commands = record_commands(bench, monkeypatch)
     stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, image_size=48))
     stages.collect("train", episodes=2, seed=0)
     stages.train("skilldiffuser", seed=0)
@@ -91,8 +123,7 @@ def test_image_size_sets_the_data_the_policy_and_the_env(bench, tmp_path, monkey
 
 
 def test_action_noise_reaches_the_training_collection_only(bench, tmp_path, monkeypatch):
-    commands = []
-    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    commands = record_commands(bench, monkeypatch)
     stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, action_noise=0.3))
     stages.collect("train", episodes=2, seed=0, action_noise=stages.cfg.action_noise)
     stages.collect("held_out", episodes=2, seed=1)
@@ -102,8 +133,7 @@ def test_action_noise_reaches_the_training_collection_only(bench, tmp_path, monk
 
 
 def test_goal_state_reaches_the_data_the_policy_and_the_env(bench, tmp_path, monkeypatch):
-    commands = []
-    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    commands = record_commands(bench, monkeypatch)
     stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_state=True))
     stages.collect("train", episodes=2, seed=0)
     stages.collect("held_out", episodes=2, seed=1)
@@ -120,8 +150,7 @@ def test_goal_state_reaches_the_data_the_policy_and_the_env(bench, tmp_path, mon
 
 
 def test_goal_readout_records_the_goal_for_skilldiffusers_training_only(bench, tmp_path, monkeypatch):
-    commands = []
-    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    commands = record_commands(bench, monkeypatch)
     config = bench.LearningBenchmarkConfig(output_dir=tmp_path, goal_readout=0.5, policies=["skilldiffuser"])
     stages = bench.Stages(config)
     stages.collect("train", episodes=2, seed=0)
@@ -139,8 +168,7 @@ def test_goal_readout_records_the_goal_for_skilldiffusers_training_only(bench, t
 
 
 def test_multisampling_and_supersampling_reach_the_data_and_the_env(bench, tmp_path, monkeypatch):
-    commands = []
-    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    commands = record_commands(bench, monkeypatch)
     for multisampling, supersampling in ((False, None), (True, 3)):
         config = bench.LearningBenchmarkConfig(
             output_dir=tmp_path, multisampling=multisampling, supersampling=supersampling
@@ -159,8 +187,7 @@ def test_multisampling_and_supersampling_reach_the_data_and_the_env(bench, tmp_p
 
 
 def test_by_default_the_goal_is_recorded_for_the_configs_estimator_and_never_observed(bench, tmp_path, monkeypatch):
-    commands = []
-    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    commands = record_commands(bench, monkeypatch)
     stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, policies=["skilldiffuser"]))
     stages.collect("train", episodes=2, seed=0)
     stages.train("skilldiffuser", seed=0)
@@ -173,8 +200,7 @@ def test_by_default_the_goal_is_recorded_for_the_configs_estimator_and_never_obs
 
 @pytest.mark.parametrize("overrides", [{}, {"goal_readout": 0.5}, {"goal_state": True}])
 def test_lerobot_diffusion_never_reads_a_goal_it_is_not_given(bench, tmp_path, monkeypatch, overrides):
-    commands = []
-    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads: commands.append(argv) or 1.0)
+    commands = record_commands(bench, monkeypatch)
     stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, **overrides))
     _, frames_only_root = stages.dataset("train_frames_only")
     (frames_only_root / "data").mkdir(parents=True)  # a copy left unfinished
