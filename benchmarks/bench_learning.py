@@ -37,6 +37,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -44,7 +45,7 @@ from pathlib import Path
 import draccus
 from lerobot.utils.constants import OBS_ENV_STATE
 
-from lerobot_skilldiffuser.envs.mt10_tasks import default_supersampling
+from lerobot_skilldiffuser.envs.mt10_tasks import default_supersampling, parse_tasks
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -135,6 +136,9 @@ class LearningBenchmarkConfig:
     # makes it a fifth of SkillDiffuser's update, where it was more than the update); an evaluation
     # runs in one process. So 2 jobs keep the 2 cores busy.
     jobs: int = 2
+    # lerobot-eval processes of each evaluation, on every that many tasks: lerobot diffusion's evaluation,
+    # the run's last stage, then takes both cores (its env steps and renders, not the policy, cost most).
+    eval_processes: int = 2
     # Policies whose stages run at a lower CPU priority (niceness LOW_PRIORITY_NICENESS) than the others'.
     # lerobot diffusion's training and evaluation are the run's longest chain (a training step costs it
     # 1.5x SkillDiffuser's, its evaluation 2-3x): at equal priority the chains share the cores evenly
@@ -168,8 +172,11 @@ class LearningBenchmarkConfig:
             raise ValueError("--goal_readout needs --goal_state=false: the goal it learns must not be observed")
         if self.supersampling is not None and self.supersampling < 1:
             raise ValueError(f"--supersampling must be at least 1. Got {self.supersampling}")
-        if self.jobs < 1 or self.threads < 1:
-            raise ValueError(f"--jobs and --threads must be at least 1. Got {self.jobs=} and {self.threads=}")
+        if self.jobs < 1 or self.threads < 1 or self.eval_processes < 1:
+            raise ValueError(
+                "--jobs, --threads and --eval_processes must be at least 1. "
+                f"Got {self.jobs=}, {self.threads=} and {self.eval_processes=}"
+            )
 
     @property
     def task_list(self) -> str:
@@ -235,11 +242,25 @@ class Stages:
         return LOW_PRIORITY_NICENESS if policy in self.cfg.low_priority else 0
 
     def _timed(self, name: str, argv: list[str], done: Path, niceness: int = 0) -> None:
+        self._timed_together(name, [argv], done, niceness)
+
+    def _timed_together(
+        self, name: str, argvs: list[list[str]], done: Path, niceness: int = 0, then: Callable[[], None] | None = None
+    ) -> None:
+        """Runs `argvs` side by side, then `then`, as one stage of their joint wall time (skipped when `done` is)."""
         if done.exists() and name in self.timings:
             print(f"[{name}] reusing {done}", flush=True)
             return
         print(f"[{name}]", flush=True)
-        seconds = run(argv, self.root / "logs" / f"{name}.log", self.cfg.threads, niceness)
+        logs = [f"{name}.log"] if len(argvs) == 1 else [f"{name}_part{i}.log" for i in range(len(argvs))]
+        start = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=len(argvs)) as pool:
+            runs = [pool.submit(run, argv, self.root / "logs" / log, self.cfg.threads, niceness) for argv, log in zip(argvs, logs)]
+            for finished in runs:
+                finished.result()  # re-raises the SystemExit of a failed command
+        if then is not None:
+            then()
+        seconds = time.perf_counter() - start
         with self.timings_lock:
             self.timings[name] = seconds
             self.timings_path.write_text(json.dumps(self.timings, indent=2))
@@ -317,20 +338,33 @@ class Stages:
         )
 
     def evaluate(self, policy: str, seed: int) -> None:
+        """lerobot-eval, in `--eval_processes` processes of every that many tasks: lerobot-eval starts each task's
+        episodes at `--seed`, so each task gets the episodes one process would give it. Their eval_info.json files
+        are merged into the one of a single process (`merge_eval_infos`)."""
         output_dir = self.run_dir(policy, seed) / "eval"
-        self._timed(
-            f"eval_{policy}_seed{seed}",
+        tasks = parse_tasks(self.cfg.task_list, HEADLINE_TASKS)
+        parts = [tasks[i :: self.cfg.eval_processes] for i in range(min(self.cfg.eval_processes, len(tasks)))]
+        part_dirs = [output_dir] if len(parts) == 1 else [output_dir / f"part{i}" for i in range(len(parts))]
+        argvs = [
             [
                 str(BIN / "lerobot-eval"), f"--policy.path={self.checkpoint(policy, seed)}",
-                "--env.type=mt10", f"--env.task={self.cfg.task_list}", f"--env.image_size={self.image_size}",
+                "--env.type=mt10", f"--env.task={','.join(part)}", f"--env.image_size={self.image_size}",
                 f"--env.goal_state={str(self.cfg.goal_state).lower()}",
                 f"--env.multisampling={str(self.cfg.multisampling).lower()}",
                 *self.cfg.supersampling_flags("env."),
                 f"--eval.n_episodes={self.cfg.eval_episodes}", "--eval.batch_size=1",
-                f"--policy.device={self.cfg.device}", f"--seed={EVAL_SEED}", f"--output_dir={output_dir}",
-            ],
-            output_dir / "eval_info.json",
-            self.niceness(policy),
+                f"--policy.device={self.cfg.device}", f"--seed={EVAL_SEED}", f"--output_dir={part_dir}",
+            ]
+            for part, part_dir in zip(parts, part_dirs)
+        ]
+
+        def merge() -> None:
+            infos = [json.loads((part_dir / "eval_info.json").read_text()) for part_dir in part_dirs]
+            (output_dir / "eval_info.json").write_text(json.dumps(merge_eval_infos(infos), indent=2))
+
+        self._timed_together(
+            f"eval_{policy}_seed{seed}", argvs, output_dir / "eval_info.json", self.niceness(policy),
+            None if len(parts) == 1 else merge,
         )
 
     def skills(self, seed: int) -> None:
@@ -401,6 +435,23 @@ def plan_quality_on(checkpoint: Path, repo_id: str, root: Path, device: str, chu
 
     policy, preprocessor, _ = load_policy(checkpoint, device)
     return asdict(dataset_plan_quality(policy, preprocessor, repo_id, root, num_chunks=chunks))
+
+
+def merge_eval_infos(infos: list[dict]) -> dict:
+    """The eval_info.json of lerobot-eval processes on disjoint tasks, as one process on all of them writes it: the
+    tasks' entries side by side, the overall averages weighted by episodes (eval_s: the slowest part's)."""
+    per_group = {group: values for info in infos for group, values in info["per_group"].items()}
+    episodes = [info["overall"]["n_episodes"] for info in infos]
+    overall = {
+        key: sum(info["overall"][key] * n for info, n in zip(infos, episodes)) / sum(episodes)
+        for key in ("avg_sum_reward", "avg_max_reward", "pc_success")
+    }
+    overall["n_episodes"] = sum(episodes)
+    overall["eval_s"] = max(info["overall"]["eval_s"] for info in infos)
+    overall["eval_ep_s"] = sum(info["overall"]["eval_s"] for info in infos) / sum(episodes)
+    for key in ("video_paths", "predicted_video_paths"):
+        overall[key] = [path for info in infos for path in info["overall"].get(key, [])]
+    return {"per_task": [task for info in infos for task in info["per_task"]], "per_group": per_group, "overall": overall}
 
 
 def success_per_task(eval_info: Path) -> dict[str, float]:

@@ -3,6 +3,7 @@
 The benchmark itself trains for an hour; these tests only build its commands (nothing is run).
 """
 
+import json
 import os
 import sys
 from dataclasses import dataclass
@@ -19,10 +20,36 @@ def bench():
     return load_benchmark("bench_learning")
 
 
-def record_commands(bench, monkeypatch) -> list[list[str]]:
-    """The commands the benchmark's stages run, recorded instead of run."""
+def flag(argv: list[str], name: str) -> str:
+    (value,) = [arg.split("=", 1)[1] for arg in argv if arg.startswith(f"--{name}=")]
+    return value
+
+
+def write_eval_info(argv: list[str], success: float = 50.0) -> None:
+    """What a lerobot-eval `argv` writes, as far as the benchmark reads it: `success` % for each task."""
+    tasks, episodes = flag(argv, "env.task").split(","), int(flag(argv, "eval.n_episodes"))
+    group = {"avg_sum_reward": 1.0, "avg_max_reward": 1.0, "pc_success": success, "n_episodes": episodes}
+    overall = {**group, "n_episodes": episodes * len(tasks), "eval_s": 10.0, "eval_ep_s": 1.0, "video_paths": []}
+    info = {"per_task": [{"task_group": task} for task in tasks], "per_group": dict.fromkeys(tasks, group), "overall": overall}
+    output_dir = Path(flag(argv, "output_dir"))
+    output_dir.mkdir(parents=True, exist_ok=True)
+    (output_dir / "eval_info.json").write_text(json.dumps(info))
+
+
+def record_commands(bench, monkeypatch, niceness: dict | None = None) -> list[list[str]]:
+    """The commands the benchmark's stages run, recorded instead of run (lerobot-eval's as if it had run), and
+    each log's niceness into `niceness`."""
     commands = []
-    monkeypatch.setattr(bench, "run", lambda argv, log_path, threads, niceness=0: commands.append(argv) or 1.0)
+
+    def fake_run(argv, log_path, threads, niceness_=0):
+        commands.append(argv)
+        if niceness is not None:
+            niceness[log_path.stem] = niceness_
+        if Path(argv[0]).name == "lerobot-eval":
+            write_eval_info(argv)
+        return 1.0
+
+    monkeypatch.setattr(bench, "run", fake_run)
     return commands
 
 
@@ -49,6 +76,7 @@ def test_sizes_collect_their_episodes(bench):
         ({"steps": 0}, "--steps"),
         ({"episodes_per_task": 0}, "--episodes_per_task"),
         ({"jobs": 0}, "--jobs"),
+        ({"eval_processes": 0}, "--eval_processes"),
         ({"image_size": 0}, "--image_size"),
         ({"action_noise": -0.1}, "--action_noise"),
     ],
@@ -77,10 +105,9 @@ def test_training_command_puts_the_size_steps_before_the_users_flags(bench, tmp_
 @pytest.mark.parametrize("low_priority", [["skilldiffuser"], []])
 def test_the_low_priority_policys_stages_run_nicer(bench, tmp_path, monkeypatch, low_priority):
     niceness = {}
-    monkeypatch.setattr(
-        bench, "run", lambda argv, log_path, threads, niceness_=0: niceness.setdefault(log_path.stem, niceness_) or 1.0
-    )
-    stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path, low_priority=low_priority))
+    record_commands(bench, monkeypatch, niceness)
+    cfg = bench.LearningBenchmarkConfig(output_dir=tmp_path, low_priority=low_priority, eval_processes=1)
+    stages = bench.Stages(cfg)
     for policy in ("skilldiffuser", "diffusion"):
         stages.train(policy, seed=0)
         stages.evaluate(policy, seed=0)
@@ -90,6 +117,35 @@ def test_the_low_priority_policys_stages_run_nicer(bench, tmp_path, monkeypatch,
         "train_skilldiffuser_seed0": low, "eval_skilldiffuser_seed0": low, "skills_skilldiffuser_seed0": low,
         "train_diffusion_seed0": 0, "eval_diffusion_seed0": 0,
     }
+
+
+def test_an_evaluation_is_split_by_task_and_merged_as_one_process_writes_it(bench, tmp_path, monkeypatch):
+    commands = record_commands(bench, monkeypatch)
+    stages = bench.Stages(bench.LearningBenchmarkConfig(output_dir=tmp_path))  # 3 tasks, 2 processes
+    stages.evaluate("diffusion", seed=0)
+    assert [flag(argv, "env.task") for argv in commands] == [
+        "reach-v3,button-press-topdown-v3", "drawer-open-v3"
+    ]
+    assert {flag(argv, "seed") for argv in commands} == {str(bench.EVAL_SEED)}
+    merged = json.loads((stages.run_dir("diffusion", 0) / "eval" / "eval_info.json").read_text())
+    assert list(merged["per_group"]) == ["reach-v3", "button-press-topdown-v3", "drawer-open-v3"]
+    assert merged["overall"]["n_episodes"] == 60
+    assert stages.timings["eval_diffusion_seed0"] >= 0
+
+
+def test_merged_averages_weigh_each_part_by_its_episodes(bench):
+    def info(tasks: list[str], success: float, eval_s: float) -> dict:
+        group = {"pc_success": success, "n_episodes": 20}
+        overall = {"avg_sum_reward": success, "avg_max_reward": 1.0, "pc_success": success, "n_episodes": 20 * len(tasks), "eval_s": eval_s}
+        return {"per_task": [{"task_group": t} for t in tasks], "per_group": dict.fromkeys(tasks, group), "overall": overall}
+
+    merged = bench.merge_eval_infos([info(["a", "b"], 90.0, 30.0), info(["c"], 30.0, 50.0)])
+    assert merged["overall"]["pc_success"] == pytest.approx(70.0)
+    assert merged["overall"]["avg_sum_reward"] == pytest.approx(70.0)
+    assert merged["overall"]["n_episodes"] == 60
+    assert merged["overall"]["eval_s"] == 50.0
+    assert merged["overall"]["eval_ep_s"] == pytest.approx(80.0 / 60)
+    assert [task["task_group"] for task in merged["per_task"]] == ["a", "b", "c"]
 
 
 def test_a_stage_runs_at_its_niceness(bench, tmp_path):
@@ -113,7 +169,7 @@ def test_image_size_sets_the_data_the_policy_and_the_env(bench, tmp_path, monkey
     stages.train("skilldiffuser", seed=0)
     stages.train("diffusion", seed=0)
     stages.evaluate("skilldiffuser", seed=0)
-    collect, train_skilldiffuser, train_diffusion, evaluate = commands
+    collect, train_skilldiffuser, train_diffusion, evaluate, _other_tasks = commands
     assert "--image_size=48" in collect
     assert "--policy.image_size=48" in train_skilldiffuser
     assert not any(flag.startswith("--policy.image_size") for flag in train_diffusion)  # it resizes itself
@@ -140,7 +196,7 @@ def test_goal_state_reaches_the_data_the_policy_and_the_env(bench, tmp_path, mon
     stages.train("skilldiffuser", seed=0)
     stages.train("diffusion", seed=0)
     stages.evaluate("diffusion", seed=0)
-    train, held_out, train_skilldiffuser, train_diffusion, evaluate = commands
+    train, held_out, train_skilldiffuser, train_diffusion, evaluate, _other_tasks = commands
     assert "--goal_state=true" in train and "--goal_state=true" in held_out
     # SkillDiffuser embeds the observed goal instead of estimating it from the first frame.
     assert set(bench.OBSERVED_GOAL_FLAGS) <= set(train_skilldiffuser)
@@ -156,7 +212,7 @@ def test_goal_readout_records_the_goal_for_skilldiffusers_training_only(bench, t
     stages.collect("train", episodes=2, seed=0)
     stages.train("skilldiffuser", seed=0)
     stages.evaluate("skilldiffuser", seed=0)
-    collect, train, evaluate = commands
+    collect, train, evaluate, _other_tasks = commands
     assert "--goal_state=true" in collect  # the target is recorded
     assert "--policy.goal_readout_loss_weight=0.5" in train
     assert not any("use_env_state" in flag for flag in train)  # the config's estimate, not the goal itself
@@ -171,12 +227,12 @@ def test_multisampling_and_supersampling_reach_the_data_and_the_env(bench, tmp_p
     commands = record_commands(bench, monkeypatch)
     for multisampling, supersampling in ((False, None), (True, 3)):
         config = bench.LearningBenchmarkConfig(
-            output_dir=tmp_path, multisampling=multisampling, supersampling=supersampling
+            output_dir=tmp_path / str(multisampling), multisampling=multisampling, supersampling=supersampling
         )
         stages = bench.Stages(config)
         stages.collect("held_out", episodes=2, seed=1)
         stages.evaluate("skilldiffuser", seed=0)
-    collect_off, evaluate_off, collect_on, evaluate_on = commands
+    collect_off, evaluate_off, _, collect_on, evaluate_on, _ = commands
     assert "--multisampling=false" in collect_off and "--env.multisampling=false" in evaluate_off
     # Unset, the converter and the env draw at their own default, the same for both.
     assert not any("supersampling" in flag for flag in collect_off + evaluate_off)
@@ -192,7 +248,7 @@ def test_by_default_the_goal_is_recorded_for_the_configs_estimator_and_never_obs
     stages.collect("train", episodes=2, seed=0)
     stages.train("skilldiffuser", seed=0)
     stages.evaluate("skilldiffuser", seed=0)
-    collect, train, evaluate = commands
+    collect, train, evaluate, _other_tasks = commands
     assert "--goal_state=true" in collect  # the estimator's target is recorded
     assert not any("env_state" in flag for flag in train)  # configs/mt10_cpu.json's estimator, as committed
     assert "--env.goal_state=false" in evaluate  # but never observed
