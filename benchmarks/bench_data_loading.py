@@ -2,16 +2,17 @@
 package's (`lerobot_skilldiffuser.column_queries`), on the same dataset items, in one process.
 
 Each config is parsed as `lerobot-train --config_path=CONFIG --dataset.repo_id=... --dataset.root=...` parses it,
-and its training set built by lerobot's `make_train_eval_datasets`, as lerobot-train builds it: the policy's delta-timestamp windows
-and the dataset's image transforms. Both queries read the same `--items` random items (after `--warmup` unmeasured
-ones); the benchmark fails unless every tensor they return is equal. One torch thread (`OMP_NUM_THREADS=1`), as the
-CPU configs train.
+and its training set built by lerobot's `make_train_eval_datasets`, as lerobot-train builds it: the policy's
+delta-timestamp windows and the dataset's image transforms. Both queries read the same `--items` random items (after
+`--warmup` unmeasured ones); the benchmark fails unless every tensor they return is equal. One torch thread
+(`OMP_NUM_THREADS=1`), as the CPU configs train.
 
 Example (the data `bench_learning.py` collects; SkillDiffuser's data keep the goal, lerobot diffusion's do not):
 
 ```shell
 python benchmarks/bench_data_loading.py --root=outputs/bench_learning/data/train
-python benchmarks/bench_data_loading.py --root=outputs/bench_learning/data/train_frames_only --configs='[configs/mt10_cpu_diffusion.json]'
+python benchmarks/bench_data_loading.py --root=outputs/bench_learning/data/train_frames_only \
+    --repo_id=bench/train_frames_only --configs='[configs/mt10_cpu_diffusion.json]'
 ```
 """
 
@@ -57,9 +58,10 @@ def read(dataset, indices: list[int]) -> tuple[float, list[dict]]:
     return 1000 * (time.perf_counter() - start) / len(indices), items
 
 
-def assert_equal(expected: list[dict], got: list[dict]) -> None:
+def check_equal(expected: list[dict], got: list[dict]) -> None:
     for one, other in zip(expected, got, strict=True):
-        assert one.keys() == other.keys(), sorted(set(one) ^ set(other))
+        if one.keys() != other.keys():
+            raise SystemExit(f"bench_data_loading: the two queries give different keys {sorted(set(one) ^ set(other))}")
         for key, value in one.items():
             same = torch.equal(value, other[key]) if isinstance(value, torch.Tensor) else value == other[key]
             if not same:
@@ -78,10 +80,10 @@ def main(cfg: DataLoadingBenchConfig) -> None:
             DatasetReader._query_hf_dataset = query
             read(dataset, indices[: cfg.warmup])
             times[name], items[name] = read(dataset, indices[cfg.warmup :])
-        assert_equal(*items.values())
+        check_equal(*items.values())
         before, after = times.values()
         print(f"| {config} | {before:.2f} | {after:.2f} | {before / after:.1f}x |")
-    column_queries.install()
+    column_queries.install()  # what importing the package left in place
 
 
 if __name__ == "__main__":

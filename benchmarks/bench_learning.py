@@ -51,8 +51,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ITERATION_TASKS = "reach-v3,drawer-open-v3,button-press-topdown-v3"
 HEADLINE_TASKS = "mt10"
-# Training steps of every policy at each size, instead of the configs' 3000. The iteration size's fit its
-# 45 minutes on 2 cores (lerobot diffusion's training is the longest stage: README, "Learning: the CPU
+# Training steps of every policy at each size, instead of the configs' 3000. The iteration size's steps
+# fit its 45 minutes on 2 cores (lerobot diffusion's training is the longest stage: README, "Learning: the CPU
 # benchmark"). Ten tasks' data in 3000 steps gave SkillDiffuser 38.5 +- 6.4% over 2 seeds, 6000 steps
 # 53.0 +- 0.7% (README).
 DEFAULT_STEPS = {"iteration": 2000, "headline": 6000}
@@ -255,7 +255,10 @@ class Stages:
         logs = [f"{name}.log"] if len(argvs) == 1 else [f"{name}_part{i}.log" for i in range(len(argvs))]
         start = time.perf_counter()
         with ThreadPoolExecutor(max_workers=len(argvs)) as pool:
-            runs = [pool.submit(run, argv, self.root / "logs" / log, self.cfg.threads, niceness) for argv, log in zip(argvs, logs)]
+            runs = [
+                pool.submit(run, argv, self.root / "logs" / log, self.cfg.threads, niceness)
+                for argv, log in zip(argvs, logs)
+            ]
             for finished in runs:
                 finished.result()  # re-raises the SystemExit of a failed command
         if then is not None:
@@ -451,7 +454,8 @@ def merge_eval_infos(infos: list[dict]) -> dict:
     overall["eval_ep_s"] = sum(info["overall"]["eval_s"] for info in infos) / sum(episodes)
     for key in ("video_paths", "predicted_video_paths"):
         overall[key] = [path for info in infos for path in info["overall"].get(key, [])]
-    return {"per_task": [task for info in infos for task in info["per_task"]], "per_group": per_group, "overall": overall}
+    per_task = [task for info in infos for task in info["per_task"]]
+    return {"per_task": per_task, "per_group": per_group, "overall": overall}
 
 
 def success_per_task(eval_info: Path) -> dict[str, float]:

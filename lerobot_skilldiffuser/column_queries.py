@@ -10,11 +10,11 @@ the training step that uses it on 2 CPU cores.
 
 The fix merged upstream after 0.6.1 (huggingface/lerobot#4314) reads each key through a `select_columns([key])` view of
 `hf_dataset`: a projection of its Arrow table that keeps the transform, which converts column by column, so the tensors
-are the same. `install()` puts that query in place of lerobot's own; importing this package calls it, only on the lerobot
-versions listed in `VERSIONS_WITHOUT_THE_FIX`. lerobot-train imports every installed plugin, so every policy it trains
-in that process reads its data this way, lerobot's own included. Its DataLoader workers are started with "spawn": they
-import only what the pickled dataset refers to, so `install()` also makes a pickled `DatasetReader` carry a
-`ColumnViews`, whose unpickling imports this package in the worker, which installs the query there too.
+are the same. `install()` puts that query in place of lerobot's own; importing this package calls it, only on the
+lerobot versions listed in `VERSIONS_WITHOUT_THE_FIX`. lerobot-train imports every installed plugin, so every policy
+it trains in that process reads its data this way, lerobot's own included. Its DataLoader workers are started with
+"spawn": they import only what the pickled dataset refers to, so `install()` also makes a pickled `DatasetReader`
+carry a `ColumnViews`, whose unpickling imports this package in the worker, which installs the query there too.
 `SKILLDIFFUSER_COLUMN_QUERIES=0` keeps lerobot's query.
 """
 

@@ -30,7 +30,8 @@ def write_eval_info(argv: list[str], success: float = 50.0) -> None:
     tasks, episodes = flag(argv, "env.task").split(","), int(flag(argv, "eval.n_episodes"))
     group = {"avg_sum_reward": 1.0, "avg_max_reward": 1.0, "pc_success": success, "n_episodes": episodes}
     overall = {**group, "n_episodes": episodes * len(tasks), "eval_s": 10.0, "eval_ep_s": 1.0, "video_paths": []}
-    info = {"per_task": [{"task_group": task} for task in tasks], "per_group": dict.fromkeys(tasks, group), "overall": overall}
+    per_task = [{"task_group": task} for task in tasks]
+    info = {"per_task": per_task, "per_group": dict.fromkeys(tasks, group), "overall": overall}
     output_dir = Path(flag(argv, "output_dir"))
     output_dir.mkdir(parents=True, exist_ok=True)
     (output_dir / "eval_info.json").write_text(json.dumps(info))
@@ -136,8 +137,12 @@ def test_an_evaluation_is_split_by_task_and_merged_as_one_process_writes_it(benc
 def test_merged_averages_weigh_each_part_by_its_episodes(bench):
     def info(tasks: list[str], success: float, eval_s: float) -> dict:
         group = {"pc_success": success, "n_episodes": 20}
-        overall = {"avg_sum_reward": success, "avg_max_reward": 1.0, "pc_success": success, "n_episodes": 20 * len(tasks), "eval_s": eval_s}
-        return {"per_task": [{"task_group": t} for t in tasks], "per_group": dict.fromkeys(tasks, group), "overall": overall}
+        overall = {
+            "avg_sum_reward": success, "avg_max_reward": 1.0, "pc_success": success, "n_episodes": 20 * len(tasks),
+            "eval_s": eval_s,
+        }
+        per_task = [{"task_group": task} for task in tasks]
+        return {"per_task": per_task, "per_group": dict.fromkeys(tasks, group), "overall": overall}
 
     merged = bench.merge_eval_infos([info(["a", "b"], 90.0, 30.0), info(["c"], 30.0, 50.0)])
     assert merged["overall"]["pc_success"] == pytest.approx(70.0)

@@ -5,6 +5,7 @@ import pickle
 import subprocess
 import sys
 from importlib.metadata import version
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,7 +14,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_skilldiffuser import column_queries
-from tiny_setup import IMAGE_KEY, make_tiny_dataset
+from tiny_setup import IMAGE_KEY, load_benchmark, make_tiny_dataset
 
 FPS = 10  # make_tiny_dataset's
 FRAMES = 10
@@ -80,7 +81,10 @@ def test_each_key_is_read_through_a_one_column_view_rebuilt_with_the_dataset(dat
     assert pickle.loads(pickle.dumps(reader))._column_views.by_key == {}
 
 
-@pytest.mark.parametrize(("opt_out", "query_module"), [("1", "lerobot_skilldiffuser.column_queries"), ("0", "lerobot.datasets.dataset_reader")])
+@pytest.mark.parametrize(
+    ("opt_out", "query_module"),
+    [("1", "lerobot_skilldiffuser.column_queries"), ("0", "lerobot.datasets.dataset_reader")],
+)
 def test_a_process_that_unpickles_the_dataset_installs_it_too(dataset_root, tmp_path, opt_out, query_module):
     # lerobot-train starts its DataLoader workers with "spawn": a worker imports what the pickled dataset refers to,
     # and lerobot-train's plugins are not among it.
@@ -110,3 +114,13 @@ def test_the_variable_keeps_lerobots_query(monkeypatch):
     assert column_queries.install() is True
     assert DatasetReader._query_hf_dataset is column_queries.query_by_column
     assert DatasetReader.__getstate__ is column_queries.reader_state_with_views
+
+
+def test_the_benchmark_reads_the_same_items_both_ways_for_each_config(dataset_root, capsys):
+    bench = load_benchmark("bench_data_loading")
+    configs = [Path("configs/mt10_cpu.json"), Path("configs/mt10_cpu_diffusion.json")]
+    bench.main(bench.DataLoadingBenchConfig(root=dataset_root, repo_id="local/tiny", configs=configs, items=8, warmup=2))
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| configs/")]
+    assert [row.split(" | ")[0].removeprefix("| ") for row in rows] == [str(config) for config in configs]
+    assert all(float(row.split(" | ")[-1].removesuffix("x |")) > 0 for row in rows)
+    assert DatasetReader._query_hf_dataset is column_queries.query_by_column
