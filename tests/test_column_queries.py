@@ -1,7 +1,6 @@
 """lerobot 0.6.1's delta-timestamp query replaced by one that decodes only the queried column (column_queries.py)."""
 
 import os
-import pickle
 import subprocess
 import sys
 from importlib.metadata import version
@@ -78,29 +77,52 @@ def test_each_key_is_read_through_a_one_column_view_rebuilt_with_the_dataset(dat
     reader.hf_dataset = reader.hf_dataset.select(range(len(reader.hf_dataset)))
     dataset[5]
     assert views.source is reader.hf_dataset
-    assert pickle.loads(pickle.dumps(reader))._column_views.by_key == {}
+    assert column_queries.reader_state_with_views(reader)[column_queries.VIEWS_ATTRIBUTE].by_key == {}
+
+
+# lerobot-train's DataLoader, its workers started with "spawn" (each worker imports what the pickled dataset refers
+# to, and the main module, which here imports this package only under its main guard, as lerobot-train's console script
+# imports no plugin at the top); each worker prints the query it has.
+SPAWNED_LOADER = """
+import sys
+
+import torch
+
+
+def report(worker_id):
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    print("worker", "lerobot_skilldiffuser" in sys.modules, DatasetReader._query_hf_dataset.__module__, flush=True)
+
+
+if __name__ == "__main__":
+    import lerobot_skilldiffuser  # noqa: F401
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset("local/tiny", root=sys.argv[1], delta_timestamps={"action": [0.0, 0.1]})
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=4, num_workers=1, multiprocessing_context="spawn", worker_init_fn=report
+    )
+    print("batch", tuple(next(iter(loader))["action"].shape), flush=True)
+"""
 
 
 @pytest.mark.parametrize(
     ("opt_out", "query_module"),
     [("1", "lerobot_skilldiffuser.column_queries"), ("0", "lerobot.datasets.dataset_reader")],
 )
-def test_a_process_that_unpickles_the_dataset_installs_it_too(dataset_root, tmp_path, opt_out, query_module):
-    # lerobot-train starts its DataLoader workers with "spawn": a worker imports what the pickled dataset refers to,
-    # and lerobot-train's plugins are not among it.
-    pickled = tmp_path / "dataset.pkl"
-    pickled.write_bytes(pickle.dumps(open_dataset(dataset_root)))
-    worker = (
-        "import pickle, sys\n"
-        "from lerobot.datasets.dataset_reader import DatasetReader\n"
-        "assert 'lerobot_skilldiffuser' not in sys.modules\n"
-        f"dataset = pickle.loads(open({str(pickled)!r}, 'rb').read())\n"
-        "print(int(dataset[3]['action'].shape[0]), DatasetReader._query_hf_dataset.__module__)\n"
-    )
+def test_lerobot_trains_spawned_dataloader_workers_install_it_too(dataset_root, tmp_path, opt_out, query_module):
+    script = tmp_path / "spawned_loader.py"
+    script.write_text(SPAWNED_LOADER)
     env = {**os.environ, column_queries.OPT_OUT_VARIABLE: opt_out}
-    done = subprocess.run([sys.executable, "-c", worker], capture_output=True, text=True, timeout=300, env=env)
+    done = subprocess.run(
+        [sys.executable, str(script), str(dataset_root)], capture_output=True, text=True, timeout=300, env=env
+    )
     assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.split()[-2:] == [str(len(ACTION_OFFSETS)), query_module]
+    lines = [line.split() for line in done.stdout.splitlines() if line.startswith(("worker", "batch"))]
+    # The worker imports the package (from the pickled reader) only when the query is installed.
+    assert lines[0] == ["worker", str(opt_out == "1"), query_module]
+    assert lines[1] == ["batch", "(4,", "2,", "3)"]
 
 
 def test_the_variable_keeps_lerobots_query(monkeypatch):
