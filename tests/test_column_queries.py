@@ -141,7 +141,8 @@ def test_the_variable_keeps_lerobots_query(monkeypatch):
 def test_the_benchmark_reads_the_same_items_both_ways_for_each_config(dataset_root, capsys):
     bench = load_benchmark("bench_data_loading")
     configs = [Path("configs/mt10_cpu.json"), Path("configs/mt10_cpu_diffusion.json")]
-    bench.main(bench.DataLoadingBenchConfig(root=dataset_root, repo_id="local/tiny", configs=configs, items=8, warmup=2))
+    cfg = bench.DataLoadingBenchConfig(root=dataset_root, repo_id="local/tiny", configs=configs, items=8, warmup=2)
+    bench.main(cfg)
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| configs/")]
     assert [row.split(" | ")[0].removeprefix("| ") for row in rows] == [str(config) for config in configs]
     assert all(float(row.split(" | ")[-1].removesuffix("x |")) > 0 for row in rows)
