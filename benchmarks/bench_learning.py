@@ -133,7 +133,7 @@ class LearningBenchmarkConfig:
     # Training-and-evaluation runs (one per policy and seed) that go side by side; above 1 the
     # training wall times in the table are shared ones. A training's update runs in one process on
     # one thread and its data loading in lerobot-train's workers (lerobot_skilldiffuser.column_queries
-    # makes it a fifth of SkillDiffuser's update, where it was more than the update); an evaluation
+    # makes it about half of SkillDiffuser's update, where it was more than the update); an evaluation
     # runs in one process. So 2 jobs keep the 2 cores busy.
     jobs: int = 2
     # lerobot-eval processes of each evaluation, on every that many tasks: lerobot diffusion's evaluation,
