@@ -1,6 +1,6 @@
 """The learning benchmark: does SkillDiffuser learn MT10, and does it match lerobot's diffusion policy?
 
-    python benchmarks/bench_learning.py                          # iteration: 3 tasks, about an hour on 2 CPU cores
+    python benchmarks/bench_learning.py                          # iteration: 3 tasks, about 41 minutes on 2 CPU cores
     python benchmarks/bench_learning.py --size=headline --seeds=[0,1]   # the ten MT10 tasks (hours)
     python benchmarks/bench_learning.py --device=cuda --paper_size=true # on a GPU, paper-size SkillDiffuser
 
