@@ -158,6 +158,10 @@ class SkillDiffuserConfig(PreTrainedConfig):
             Before the start step it is a plain copy; a decay of 0 keeps it equal to the trained
             networks.
         inverse_dynamics_hidden_dims: Hidden widths of the inverse-dynamics MLP.
+        inverse_dynamics_window: Consecutive latent states the inverse dynamics reads per action: 2
+            (the paper) decodes a_t from (z_t, z_t+1); 3 from (z_t, z_t+1, z_t+2), the plan's last
+            state repeated past its end. Under contact (pushing, carrying) the hand lags its target,
+            so one step of motion says less about the action than two.
         diffusion_loss_weight: lambda in commitment + lambda * diffusion + inverse dynamics.
         behavior_cloning_loss_weight: Weight of an auxiliary loss (0: off, as in the paper): an MLP
             of `inverse_dynamics_hidden_dims` predicts the chunk's `horizon - 1` actions from its
@@ -273,6 +277,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
 
     # Inverse dynamics.
     inverse_dynamics_hidden_dims: tuple[int, ...] = (256, 256)
+    inverse_dynamics_window: int = 2
 
     # Loss.
     diffusion_loss_weight: float = 0.005
@@ -305,6 +310,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
             raise ValueError(f"`cpu_threads` must be at least 1, or None for torch's default. Got {self.cpu_threads=}")
         if self.n_obs_steps < 1:
             raise ValueError(f"`n_obs_steps` must be at least 1. Got {self.n_obs_steps=}")
+        if self.inverse_dynamics_window < 2:
+            raise ValueError(
+                "The inverse dynamics needs at least two latent states (a motion) per action. "
+                f"Got {self.inverse_dynamics_window=}"
+            )
         if self.horizon < 2:
             raise ValueError(f"`horizon` must be at least 2 (a plan needs a next state). Got {self.horizon=}")
         if not 1 <= self.replan_every <= self.horizon - 1:

@@ -186,7 +186,9 @@ class SkillDiffuserModel(nn.Module):
         self.codebook = SkillCodebook(config)
         self.planner = SkillConditionedPlanner(config)
         action_dim = config.action_feature.shape[0]
-        self.inverse_dynamics = make_mlp([2 * config.hidden_dim, *config.inverse_dynamics_hidden_dims, action_dim])
+        self.inverse_dynamics = make_mlp(
+            [config.inverse_dynamics_window * config.hidden_dim, *config.inverse_dynamics_hidden_dims, action_dim]
+        )
         # Training only (see `behavior_cloning_loss_weight`): a chunk's actions from its first latent alone.
         self.behavior_cloning_head = (
             nn.Sequential(
@@ -578,9 +580,13 @@ class SkillDiffuserModel(nn.Module):
         return torch.cat([current_latent[:, None], plan[:, 1:]], dim=1)
 
     def decode_actions(self, latent_plan: Tensor, ema: bool = False) -> Tensor:
-        """Inverse dynamics on each pair of consecutive latent states: (B, H, D) -> (B, H - 1, action_dim)."""
-        pairs = torch.cat([latent_plan[:, :-1], latent_plan[:, 1:]], dim=-1)  # (B, H - 1, 2D)
-        return self.network("inverse_dynamics", ema)(pairs)
+        """Inverse dynamics on each window of `inverse_dynamics_window` (k) consecutive latent states,
+        the last state repeated past the plan's end: (B, H, D) -> (B, H - 1, action_dim)."""
+        k = self.config.inverse_dynamics_window
+        horizon = latent_plan.shape[1]
+        padded = torch.cat([latent_plan, latent_plan[:, -1:].expand(-1, k - 2, -1)], dim=1)  # (B, H + k - 2, D)
+        windows = torch.cat([padded[:, i : i + horizon - 1] for i in range(k)], dim=-1)  # (B, H - 1, k * D)
+        return self.network("inverse_dynamics", ema)(windows)
 
     def plan_actions(
         self,

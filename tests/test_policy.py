@@ -321,6 +321,28 @@ def test_behavior_cloning_predicts_the_chunk_from_its_first_latent_and_trains_th
     }
 
 
+@pytest.mark.parametrize("window", [2, 3])
+def test_inverse_dynamics_reads_windows_of_consecutive_latents_with_the_last_repeated(text_encoder, window):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(tiny_config(text_encoder, inverse_dynamics_window=window))
+    model = policy.model
+    horizon, hidden = policy.config.horizon, policy.config.hidden_dim
+    inputs = []
+    model.inverse_dynamics.register_forward_pre_hook(lambda module, args: inputs.append(args[0]))
+    latent_plan = torch.randn(BATCH, horizon, hidden)
+    actions = model.decode_actions(latent_plan)
+    assert actions.shape == (BATCH, horizon - 1, ACTION_DIM)
+    (windows,) = inputs
+    assert windows.shape == (BATCH, horizon - 1, window * hidden)
+    for t in range(horizon - 1):
+        expected = [latent_plan[:, min(t + i, horizon - 1)] for i in range(window)]
+        torch.testing.assert_close(windows[:, t], torch.cat(expected, dim=-1), rtol=0, atol=0)
+    # The last action of a plan reads its latents only from t on: what comes before does not change it.
+    moved = latent_plan.clone()
+    moved[:, : horizon - 2] += 1.0
+    torch.testing.assert_close(model.decode_actions(moved)[:, -1], actions[:, -1])
+
+
 def test_padded_steps_do_not_enter_the_losses(policy):
     config = policy.config
     batch = training_batch(config)
@@ -620,6 +642,7 @@ def test_wrong_number_of_frames_is_a_clear_error(policy):
         ({"image_random_shift": 8}, "image_random_shift"),
         ({"behavior_cloning_loss_weight": -0.1}, "behavior_cloning_loss_weight"),
         ({"cpu_threads": 0}, "cpu_threads"),
+        ({"inverse_dynamics_window": 1}, "inverse_dynamics_window"),
     ],
 )
 def test_config_rejects_inconsistent_values(text_encoder, overrides, message):
