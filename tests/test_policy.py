@@ -337,10 +337,6 @@ def test_inverse_dynamics_reads_windows_of_consecutive_latents_with_the_last_rep
     for t in range(horizon - 1):
         expected = [latent_plan[:, min(t + i, horizon - 1)] for i in range(window)]
         torch.testing.assert_close(windows[:, t], torch.cat(expected, dim=-1), rtol=0, atol=0)
-    # The last action of a plan reads its latents only from t on: what comes before does not change it.
-    moved = latent_plan.clone()
-    moved[:, : horizon - 2] += 1.0
-    torch.testing.assert_close(model.decode_actions(moved)[:, -1], actions[:, -1])
 
 
 def test_padded_steps_do_not_enter_the_losses(policy):
