@@ -106,6 +106,9 @@ class LearningBenchmarkConfig:
     # policy reads it as its environment state. Otherwise the goal is SkillDiffuser's training target
     # only, the envs never observe it, and lerobot's diffusion policy trains on copies without it.
     goal_state: bool = False
+    # Record the task's object's start position after the goal (`skilldiffuser-convert mt10 --object_state`,
+    # its default): SkillDiffuser's estimator learns it beside the goal; with --goal_state the envs observe it too.
+    object_state: bool = True
     # Train SkillDiffuser's goal read-out at this weight (`--policy.goal_readout_loss_weight`; 0: off).
     goal_readout: float = 0.0
     # Render the data and the envs with the scene's 4x multisampling (`skilldiffuser-convert mt10
@@ -280,7 +283,8 @@ class Stages:
                 f"--tasks={self.cfg.task_list.replace(HEADLINE_TASKS, 'all')}",
                 f"--episodes_per_task={episodes}", f"--image_size={self.image_size}",
                 f"--workers={self.cfg.workers}", f"--seed={seed}", f"--action_noise={action_noise}",
-                "--goal_state=true", f"--multisampling={str(self.cfg.multisampling).lower()}",
+                "--goal_state=true", f"--object_state={str(self.cfg.object_state).lower()}",
+                f"--multisampling={str(self.cfg.multisampling).lower()}",
                 *self.cfg.supersampling_flags(), "--overwrite=true",
             ],
             root / "meta" / "info.json",
@@ -353,6 +357,7 @@ class Stages:
                 str(BIN / "lerobot-eval"), f"--policy.path={self.checkpoint(policy, seed)}",
                 "--env.type=mt10", f"--env.task={','.join(part)}", f"--env.image_size={self.image_size}",
                 f"--env.goal_state={str(self.cfg.goal_state).lower()}",
+                f"--env.object_state={str(self.cfg.goal_state and self.cfg.object_state).lower()}",
                 f"--env.multisampling={str(self.cfg.multisampling).lower()}",
                 *self.cfg.supersampling_flags("env."),
                 f"--eval.n_episodes={self.cfg.eval_episodes}", "--eval.batch_size=1",

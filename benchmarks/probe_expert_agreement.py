@@ -48,7 +48,7 @@ from lerobot.utils.random_utils import set_seed
 from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
 from lerobot_skilldiffuser.envs.mt10_env import GOAL_KEY
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env, observe, reset_env
-from lerobot_skilldiffuser.envs.mt10_tasks import MAX_EPISODE_STEPS, default_supersampling, instruction
+from lerobot_skilldiffuser.envs.mt10_tasks import GOAL_DIM, MAX_EPISODE_STEPS, default_supersampling, instruction
 
 EVAL_SEED = 100_000  # bench_learning.py's first evaluation seed (lerobot-eval --seed)
 HAND_MOTION = slice(0, 3)  # the xyz part of a Meta-World action; the 4th is the gripper
@@ -282,7 +282,8 @@ def goal_readout_estimator(checkpoint: Path) -> GoalEstimator:
     estimator's estimate (`estimate_env_state`), else its goal read-out of the frame's latent state.
 
     The read-out is trained on the latents of the trained (not the EMA) encoder, so it reads those;
-    either output is the normalized `observation.environment_state`, unnormalized with the checkpoint's stats.
+    either output is the normalized `observation.environment_state`, unnormalized with the checkpoint's stats,
+    whose first values are the goal (an object's start follows them with `skilldiffuser-convert --object_state`).
     """
     config = PreTrainedConfig.from_pretrained(checkpoint)
     config.device = "cpu"
@@ -312,7 +313,7 @@ def goal_readout_estimator(checkpoint: Path) -> GoalEstimator:
         else:
             goals = head(model.to_latent(model.encode_states({image_key: frames}))[:, 0])
         transition = create_transition(observation={OBS_ENV_STATE: goals})
-        return unnormalizer(transition)[TransitionKey.OBSERVATION][OBS_ENV_STATE].numpy()
+        return unnormalizer(transition)[TransitionKey.OBSERVATION][OBS_ENV_STATE].numpy()[:, :GOAL_DIM]
 
     return estimate
 

@@ -41,7 +41,7 @@ from torch import Tensor, nn
 
 from lerobot_skilldiffuser.configuration_skilldiffuser import LOREL_CONV_BACKBONE, SkillDiffuserConfig
 from lerobot_skilldiffuser.envs.mt10_rendering import CAMERA_NAME, make_env, observe, reset_env
-from lerobot_skilldiffuser.envs.mt10_tasks import GOAL_SLICE
+from lerobot_skilldiffuser.envs.mt10_tasks import GOAL_DIM, GOAL_SLICE
 from lerobot_skilldiffuser.vision import LorelConvEncoder, ResNetEncoder
 
 TASK = "reach-v3"
@@ -179,7 +179,8 @@ def demo_frames(cfg: ProbeConfig) -> tuple[Tensor, Tensor]:
         keep &= (columns["frame_index"] >= first) & (columns["frame_index"] <= last)
     rows = dataset.hf_dataset.select(torch.nonzero(keep)[:, 0].tolist())[:]
     (image_key,) = dataset.meta.camera_keys
-    return torch.stack(rows[image_key]), torch.stack(rows[OBS_ENV_STATE]).float()
+    # The goal comes first in the recorded state (the object's start follows it, `--object_state`).
+    return torch.stack(rows[image_key]), torch.stack(rows[OBS_ENV_STATE])[:, :GOAL_DIM].float()
 
 
 def policy_latent_predictions(cfg: ProbeConfig, frames: Tensor, goals: Tensor, held_out: Tensor) -> tuple[Tensor, str]:

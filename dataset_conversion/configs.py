@@ -145,6 +145,10 @@ class Mt10ConvertConfig:
     # configs/mt10_cpu.json learns to estimate it from the first frame (its training target only); a
     # policy that reads it as an input needs `lerobot-eval --env.goal_state=true`. false: frames and agent_pos only.
     goal_state: bool = True
+    # With --goal_state, record after the goal the position (x, y, z) of the task's object (puck, peg,
+    # handle, button; Meta-World's observation[4:7]) at the episode's start, the same in every frame:
+    # configs/mt10_cpu.json's estimator learns to find it in the first frame beside the goal. false: the goal only.
+    object_state: bool = True
     # Render without shadows and multisampling: several times faster on a CPU renderer.
     fast_rendering: bool = True
     # With --fast_rendering, keep the scene's 4x multisampling: without it the goal marker, smaller

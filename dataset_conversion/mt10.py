@@ -4,7 +4,8 @@ Each episode is one rollout of metaworld's scripted expert, observed as lerobot'
 observes it (see lerobot_skilldiffuser/envs/mt10_rendering.py), up to and including the action that solved the task:
     observation.image   (S, S, 3) uint8, camera corner2, S = --image_size
     observation.state   (4,) float32, agent_pos: hand x, y, z, gripper opening
-    observation.environment_state   (3,) float32, the task's goal x, y, z (not with --goal_state=false)
+    observation.environment_state   (3,) float32, the task's goal x, y, z (not with --goal_state=false);
+                        (6,) with --object_state=true: then the task's object's x, y, z at the episode's start
     action              (4,) float32 in [-1, 1]: hand dx, dy, dz, gripper (+1 closes)
     task                the task's instruction, from --instructions
 """
@@ -15,6 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from lerobot.envs.metaworld import TASK_POLICY_MAPPING
 from lerobot.utils.constants import OBS_ENV_STATE
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
@@ -22,7 +24,7 @@ from metaworld.sawyer_xyz_env import SawyerXYZEnv
 from dataset_conversion.configs import Mt10ConvertConfig
 from dataset_conversion.episode_writer import make_episode_writer
 from dataset_conversion.errors import ConversionInputError
-from dataset_conversion.mt10_rollout import SlotSpec, collect_slot
+from dataset_conversion.mt10_rollout import Episode, SlotSpec, collect_slot
 from dataset_conversion.output import (
     CARD_DESCRIPTION,
     HUB_TAGS,
@@ -53,6 +55,7 @@ ROBOT_TYPE = "sawyer"
 IMAGE_NAMES = ["height", "width", "channels"]
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
 GOAL_NAMES = ["goal_x", "goal_y", "goal_z"]
+OBJECT_NAMES = ["object_start_x", "object_start_y", "object_start_z"]
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
 MT10_HUB_TAGS = ["metaworld", "mt10"]
 
@@ -82,7 +85,7 @@ def resolve_tasks(tasks: str) -> list[str]:
         raise ConversionInputError(f"--tasks={tasks}: {error}") from None
 
 
-def mt10_features(image_size: int, use_videos: bool, goal_state: bool) -> dict[str, dict]:
+def mt10_features(image_size: int, use_videos: bool, goal_state: bool, object_state: bool = False) -> dict[str, dict]:
     features = {
         "observation.image": {
             "dtype": "video" if use_videos else "image",
@@ -93,8 +96,17 @@ def mt10_features(image_size: int, use_videos: bool, goal_state: bool) -> dict[s
         "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": ACTION_NAMES},
     }
     if goal_state:
-        features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (len(GOAL_NAMES),), "names": GOAL_NAMES}
+        names = GOAL_NAMES + (OBJECT_NAMES if object_state else [])
+        features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (len(names),), "names": names}
     return features
+
+
+def environment_state(episode: Episode, object_state: bool) -> np.ndarray:
+    """(T, 3) the goal before each action; with `object_state` (T, 6): then the object's start position."""
+    if not object_state:
+        return episode.goals
+    object_start = np.broadcast_to(episode.object_start, episode.goals.shape)
+    return np.concatenate([episode.goals, object_start], axis=1)
 
 
 def slot_specs(cfg: Mt10ConvertConfig, tasks: list[str]) -> list[SlotSpec]:
@@ -173,7 +185,7 @@ def write_mt10_part(part: Mt10Part, dataset_root: Path) -> dict:
         cfg.repo_id,
         dataset_root,
         FPS,
-        mt10_features(cfg.image_size, cfg.use_videos, cfg.goal_state),
+        mt10_features(cfg.image_size, cfg.use_videos, cfg.goal_state, cfg.object_state),
         ROBOT_TYPE,
         cfg.image_writer_threads,
         cfg.png_compress_level,
@@ -202,7 +214,7 @@ def write_mt10_part(part: Mt10Part, dataset_root: Path) -> dict:
                 "action": result.episode.actions,
             }
             if cfg.goal_state:
-                frames[OBS_ENV_STATE] = result.episode.goals
+                frames[OBS_ENV_STATE] = environment_state(result.episode, cfg.object_state)
             writer.add_episode(frames, instruction(spec.task, cfg.instructions))
             tally.episodes += 1
             episodes.append({"task": spec.task, "slot": spec.slot, "seed": result.episode.seed})
@@ -291,9 +303,15 @@ def _noise_note(cfg: Mt10ConvertConfig) -> str:
 def _goal_note(cfg: Mt10ConvertConfig) -> str:
     if not cfg.goal_state:
         return ""
+    objects = (
+        ", then the task's object's position at the episode's start (Meta-World's observation[4:7] after reset; "
+        "`--env.object_state=true` as well)"
+        if cfg.object_state
+        else ""
+    )
     return (
-        " `observation.environment_state` is the task's goal position (x, y, z; Meta-World's observation[36:39]), "
-        "which `lerobot-eval --env.type=mt10 --env.goal_state=true` observes too. SkillDiffuser's "
+        " `observation.environment_state` is the task's goal position (x, y, z; Meta-World's observation[36:39])"
+        f"{objects}, which `lerobot-eval --env.type=mt10 --env.goal_state=true` observes too. SkillDiffuser's "
         "configs/mt10_cpu.json learns to estimate it from the first frame and reads only frames at evaluation; "
         "a policy that reads it as an input needs `--env.goal_state=true`."
     )

@@ -13,7 +13,7 @@ import numpy as np
 from metaworld.policies.policy import Policy
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
-from lerobot_skilldiffuser.envs.mt10_rendering import observe, reset_env
+from lerobot_skilldiffuser.envs.mt10_rendering import object_position, observe, reset_env
 
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0  # metaworld's and lerobot's action space
 
@@ -38,6 +38,7 @@ class Episode:
     images: np.ndarray  # (T, H, W, 3) uint8, the frame before each action
     states: np.ndarray  # (T, 4) float32, agent_pos before each action
     goals: np.ndarray  # (T, 3) float32, the task's goal position before each action
+    object_start: np.ndarray  # (3,) float32, the task's object's position at reset
     actions: np.ndarray  # (T, 4) float32, in [-1, 1]
 
 
@@ -63,6 +64,7 @@ def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int, act
     """
     noise = np.random.default_rng(seed)
     raw_observation = reset_env(env, seed)
+    object_start = object_position(env)
     images, states, goals, actions = [], [], [], []
     success = False
     for _ in range(max_steps):
@@ -82,7 +84,7 @@ def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int, act
         success = bool(info["success"])
         if success:
             break
-    return Episode(seed, success, np.stack(images), np.stack(states), np.stack(goals), np.stack(actions))
+    return Episode(seed, success, np.stack(images), np.stack(states), np.stack(goals), object_start, np.stack(actions))
 
 
 def collect_slot(spec: SlotSpec, env: SawyerXYZEnv) -> SlotResult:

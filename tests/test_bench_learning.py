@@ -208,6 +208,14 @@ def test_goal_state_reaches_the_data_the_policy_and_the_env(bench, tmp_path, mon
     assert "--policy.estimate_env_state=false" in train_skilldiffuser
     assert not any("use_env_state" in flag for flag in train_diffusion)  # it reads every dataset feature
     assert "--env.goal_state=true" in evaluate
+    assert "--object_state=true" in train and "--env.object_state=true" in evaluate  # as recorded, so observed
+    commands.clear()
+    config = bench.LearningBenchmarkConfig(output_dir=tmp_path / "goal_only", goal_state=True, object_state=False)
+    goal_only = bench.Stages(config)
+    goal_only.collect("train", episodes=2, seed=0)
+    goal_only.evaluate("diffusion", seed=0)
+    train, evaluate, _other_tasks = commands
+    assert "--object_state=false" in train and "--env.object_state=false" in evaluate
 
 
 def test_goal_readout_records_the_goal_for_skilldiffusers_training_only(bench, tmp_path, monkeypatch):
@@ -254,9 +262,9 @@ def test_by_default_the_goal_is_recorded_for_the_configs_estimator_and_never_obs
     stages.train("skilldiffuser", seed=0)
     stages.evaluate("skilldiffuser", seed=0)
     collect, train, evaluate, _other_tasks = commands
-    assert "--goal_state=true" in collect  # the estimator's target is recorded
+    assert "--goal_state=true" in collect and "--object_state=true" in collect  # the estimator's targets
     assert not any("env_state" in flag for flag in train)  # configs/mt10_cpu.json's estimator, as committed
-    assert "--env.goal_state=false" in evaluate  # but never observed
+    assert "--env.goal_state=false" in evaluate and "--env.object_state=false" in evaluate  # never observed
 
 
 @pytest.mark.parametrize("overrides", [{}, {"goal_readout": 0.5}, {"goal_state": True}])

@@ -152,8 +152,8 @@ def test_action_noise_moves_the_env_off_the_expert_path_and_records_the_experts_
 
 def test_goal_state_records_each_episodes_goal_at_every_frame(tmp_path):
     root = tmp_path / "goal"
-    assert main([*mt10_args(root), "--tasks=reach-v3", "--episodes_per_task=1"]) == 0  # recorded by default
-    dataset = LeRobotDataset(REPO_ID, root=root)
+    assert main([*mt10_args(root), "--tasks=reach-v3", "--episodes_per_task=1", "--object_state=false"]) == 0
+    dataset = LeRobotDataset(REPO_ID, root=root)  # the goal is recorded by default
     assert dataset.features[OBS_ENV_STATE]["names"] == ["goal_x", "goal_y", "goal_z"]
     seed = json.loads((root / REPORT_FILE).read_text())["episodes"][0]["seed"]
     env = make_env("reach-v3", IMAGE_SIZE)
@@ -163,6 +163,24 @@ def test_goal_state_records_each_episodes_goal_at_every_frame(tmp_path):
     goals = np.stack([dataset[index][OBS_ENV_STATE].numpy() for index in range(len(dataset))])
     assert np.array_equal(goals, np.broadcast_to(goal, goals.shape))
     assert OBS_ENV_STATE not in mt10.mt10_features(IMAGE_SIZE, use_videos=False, goal_state=False)
+
+
+def test_object_state_records_the_objects_start_after_the_goal_at_every_frame(tmp_path):
+    task, root = "drawer-open-v3", tmp_path / "object"
+    assert main([*mt10_args(root), f"--tasks={task}", "--episodes_per_task=1"]) == 0  # recorded by default
+    dataset = LeRobotDataset(REPO_ID, root=root)
+    assert dataset.features[OBS_ENV_STATE]["names"][3:] == ["object_start_x", "object_start_y", "object_start_z"]
+    seed = json.loads((root / REPORT_FILE).read_text())["episodes"][0]["seed"]
+    env = make_env(task, IMAGE_SIZE)
+    stale = reset_env(env, seed)[4:7]  # metaworld's reset observes the handle where it stood before
+    goal = env._target_pos.astype(np.float32)
+    settled = env.step(np.zeros(4, dtype=np.float32))[0][4:7]  # observed after a physics step: where it is
+    env.close()
+    states = np.stack([dataset[index][OBS_ENV_STATE].numpy() for index in range(len(dataset))])  # (T, 6)
+    assert np.array_equal(states, np.broadcast_to(states[0], states.shape))
+    np.testing.assert_array_equal(states[0, :3], goal)
+    np.testing.assert_allclose(states[0, 3:], settled, atol=1e-3)
+    assert np.abs(stale - settled).max() > 0.01
 
 
 def test_mt10_shards_aggregate_into_the_single_run_dataset(mt10_root, tmp_path):
@@ -314,6 +332,9 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
     assert "environment_state" not in card
     with_goal = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3")  # the default
     assert "`observation.environment_state` is the task's goal position" in card_description(with_goal, tallies)
+    assert "then the task's object's position at the episode's start" in card_description(with_goal, tallies)
+    goal_only = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", object_state=False)
+    assert "object" not in card_description(goal_only, tallies)
     multisampled = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", multisampling=True)
     assert "the shadows off (`model.vis.quality.shadowsize = 0`) and the scenes' 4x multisampling" in card_description(
         multisampled, tallies

@@ -11,8 +11,8 @@ from lerobot.scripts.lerobot_eval import rollout
 
 from lerobot_skilldiffuser.envs.mt10 import MT10EnvConfig
 from lerobot_skilldiffuser.envs.mt10_rendering import make_env as make_metaworld_env
-from lerobot_skilldiffuser.envs.mt10_rendering import observe, reset_env
-from lerobot_skilldiffuser.envs.mt10_tasks import GOAL_DIM, MT10_TASKS, PAPER_INSTRUCTIONS
+from lerobot_skilldiffuser.envs.mt10_rendering import object_position, observe, reset_env
+from lerobot_skilldiffuser.envs.mt10_tasks import GOAL_DIM, MT10_TASKS, OBJECT_DIM, PAPER_INSTRUCTIONS
 from tiny_setup import untrained_env_policy
 
 ROLLOUT_STEPS = 3
@@ -130,6 +130,28 @@ def test_mt10_env_observes_the_goal_when_asked(text_encoder):
     )
     episode = short_rollout(env_cfg, policy, preprocessor, postprocessor)
     assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)
+
+
+def test_mt10_env_observes_the_objects_start_after_the_goal_when_asked():
+    task, seed = "drawer-open-v3", 3  # metaworld's own reset observes its handle where it stood before
+    env_cfg = MT10EnvConfig(task=task, image_size=32, goal_state=True, object_state=True)
+    env = env_cfg.create_envs(n_envs=1)[task][0]
+    try:
+        first, _ = env.reset(seed=[seed])
+        later = env.step(np.full((1, 4), 0.5))[0]  # the hand moves, the recorded start does not
+    finally:
+        env.close()
+    reference_env = make_metaworld_env(task, 32)
+    reset_env(reference_env, seed)
+    start = object_position(reference_env)
+    settled = reference_env.step(np.zeros(4))[0][4:7]
+    reference_env.close()
+    assert env_cfg.features["environment_state"].shape == (GOAL_DIM + OBJECT_DIM,)
+    np.testing.assert_allclose(first["environment_state"][0, GOAL_DIM:], start, rtol=1e-6)
+    np.testing.assert_allclose(start, settled, atol=1e-3)
+    np.testing.assert_array_equal(later["environment_state"], first["environment_state"])
+    with pytest.raises(ValueError, match="`object_state` observes the object after the goal"):
+        MT10EnvConfig(task=task, object_state=True)
 
 
 def test_a_policy_that_estimates_the_goal_rolls_out_where_the_env_does_not_observe_it(text_encoder):

@@ -171,15 +171,15 @@ def test_the_goal_estimator_of_a_checkpoint_that_estimates_its_state_reads_its_e
     probe, text_encoder, tmp_path
 ):
     low, high = 0.5, 1.5
-    policy, preprocessor, postprocessor = untrained_env_policy(
-        text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4, goal_dim=3, goal_range=(low, high), estimate_goal=True
+    policy, preprocessor, postprocessor = untrained_env_policy(  # the goal, then the object's start
+        text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4, goal_dim=6, goal_range=(low, high), estimate_goal=True
     )
     save_checkpoint(tmp_path, policy, preprocessor, postprocessor)
     images = np.random.default_rng(0).integers(0, 256, (2, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
     frames = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255  # (2, 3, S, S)
     with torch.no_grad():
-        normalized = policy.model.env_state_estimator({IMAGE_KEY: frames})  # (2, 3)
-    expected = low + (normalized.numpy() + 1) / 2 * (high - low)
+        normalized = policy.model.env_state_estimator({IMAGE_KEY: frames})  # (2, 6)
+    expected = low + (normalized[:, :3].numpy() + 1) / 2 * (high - low)  # the goal only
     np.testing.assert_allclose(probe.goal_readout_estimator(tmp_path)(images), expected, rtol=1e-5, atol=1e-6)
 
 

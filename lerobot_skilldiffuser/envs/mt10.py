@@ -16,7 +16,9 @@ Compared with lerobot's own `--env.type=metaworld`:
 - with `--env.goal_state=true`, observations also carry `environment_state`: the task's goal
   position (Meta-World's observation[36:39]; `skilldiffuser-convert mt10` records it by default),
   and `--env.goal_noise=S` offsets it by a Gaussian error of S meters on each axis, drawn once per
-  episode (a goal known only as precisely as a perception would estimate it).
+  episode (a goal known only as precisely as a perception would estimate it), and with
+  `--env.object_state=true` the task's object's position at reset follows it (the converter's
+  `--object_state=true`);
 Frames, camera, flip and `agent_pos` are those of the converter: both build their envs in
 `lerobot_skilldiffuser.envs.mt10_rendering`. This module stays light (no metaworld import), because
 lerobot imports the plugin at the start of every run.
@@ -35,6 +37,7 @@ from .mt10_tasks import (
     FPS,
     GOAL_DIM,
     MAX_EPISODE_STEPS,
+    OBJECT_DIM,
     Instructions,
     default_supersampling,
     parse_tasks,
@@ -67,6 +70,9 @@ class MT10EnvConfig(EnvConfig):
     # With goal_state, add to the observed goal an offset drawn once per episode from a Gaussian of this
     # standard deviation on each axis, in meters (0: the true goal). Success is still judged on the true goal.
     goal_noise: float = 0.0
+    # With goal_state, observe after the goal the task's object's position at reset, as the converter's
+    # --object_state (a policy trained on such data that embeds the recorded state, not its estimate).
+    object_state: bool = False
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
     )
@@ -92,11 +98,14 @@ class MT10EnvConfig(EnvConfig):
             raise ValueError(f"`goal_noise` must be at least 0. Got {self.goal_noise=}")
         if self.goal_noise > 0 and not self.goal_state:
             raise ValueError("`goal_noise` perturbs the observed goal: it needs `goal_state=true`")
+        if self.object_state and not self.goal_state:
+            raise ValueError("`object_state` observes the object after the goal: it needs `goal_state=true`")
         self.tasks()  # validates the task list
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,))
         self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
         if self.goal_state:
-            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(GOAL_DIM,))
+            env_dim = GOAL_DIM + (OBJECT_DIM if self.object_state else 0)
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(env_dim,))
 
     def tasks(self) -> list[str]:
         return parse_tasks(self.task, MT10_GROUP)
@@ -112,6 +121,7 @@ class MT10EnvConfig(EnvConfig):
             "supersampling": self.supersampling,
             "goal_state": self.goal_state,
             "goal_noise": self.goal_noise,
+            "object_state": self.object_state,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:

@@ -6,8 +6,8 @@ from gymnasium import spaces
 from lerobot.envs.metaworld import MetaworldEnv
 
 from .frame_cache import FrameCache
-from .mt10_rendering import make_env, reset_env
-from .mt10_tasks import GOAL_DIM, GOAL_SLICE, Instructions, instruction
+from .mt10_rendering import make_env, object_position, reset_env
+from .mt10_tasks import GOAL_DIM, GOAL_SLICE, OBJECT_DIM, Instructions, instruction
 
 GOAL_KEY = "environment_state"  # lerobot's preprocess_observation maps it to observation.environment_state
 
@@ -18,7 +18,8 @@ class MT10Env(MetaworldEnv):
     Everything else (reset seeding, the corner2 flip, `agent_pos`, success and termination) is
     lerobot's; only the underlying metaworld env is built by `lerobot_skilldiffuser.envs.mt10_rendering`,
     as the MT10 converter builds it. With `goal_state`, observations also carry the task's goal position,
-    offset by `goal_noise` meters (standard deviation per axis) drawn at each reset from the reset's seed.
+    offset by `goal_noise` meters (standard deviation per axis) drawn at each reset from the reset's seed,
+    and with `object_state` then the task's object's position at reset, as the converter's --object_state.
     `render()` gives the last observation's frame again while the scene has not moved (`FrameCache`).
     """
 
@@ -31,6 +32,7 @@ class MT10Env(MetaworldEnv):
         fast_rendering: bool,
         goal_state: bool = False,
         goal_noise: float = 0.0,
+        object_state: bool = False,
         multisampling: bool = False,
         supersampling: int = 1,
     ):
@@ -47,9 +49,12 @@ class MT10Env(MetaworldEnv):
         self.goal_noise = goal_noise
         self._goal_noise_rng = np.random.default_rng()
         self._goal_offset = np.zeros(GOAL_DIM)
+        self.object_state = object_state
+        self._object_start = np.zeros(OBJECT_DIM)
         self._frame_cache = FrameCache()
         if goal_state:
-            goal_space = spaces.Box(low=-1000.0, high=1000.0, shape=(GOAL_DIM,), dtype=np.float64)
+            shape = (GOAL_DIM + (OBJECT_DIM if object_state else 0),)
+            goal_space = spaces.Box(low=-1000.0, high=1000.0, shape=shape, dtype=np.float64)
             self.observation_space = spaces.Dict({**self.observation_space.spaces, GOAL_KEY: goal_space})
 
     def _ensure_env(self) -> None:
@@ -65,13 +70,16 @@ class MT10Env(MetaworldEnv):
         # lerobot's reset, with the kinematics recomputed before the first frame (see `reset_env`).
         self._ensure_env()
         gym.Env.reset(self, seed=seed)
-        return self._format_raw_obs(reset_env(self._env, seed)), {"is_success": False}
+        raw_obs = reset_env(self._env, seed)
+        self._object_start = object_position(self._env)
+        return self._format_raw_obs(raw_obs), {"is_success": False}
 
     def _format_raw_obs(self, raw_obs: np.ndarray) -> dict:
         observation = super()._format_raw_obs(raw_obs)
         self._frame_cache.store(self._env.data, observation["pixels"])
         if self.goal_state:
-            observation[GOAL_KEY] = raw_obs[GOAL_SLICE] + self._goal_offset
+            goal = raw_obs[GOAL_SLICE] + self._goal_offset
+            observation[GOAL_KEY] = np.concatenate([goal, self._object_start]) if self.object_state else goal
         return observation
 
     def render(self) -> np.ndarray:

@@ -19,7 +19,7 @@ from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
 from .gl import default_to_headless_gl
-from .mt10_tasks import AGENT_POS_DIM, GOAL_SLICE
+from .mt10_tasks import AGENT_POS_DIM, GOAL_SLICE, OBJECT_SLICE
 
 CAMERA_NAME = "corner2"
 CORNER2_POSITION = (0.75, 0.075, 0.7)  # where lerobot's MetaworldEnv puts corner2
@@ -119,3 +119,13 @@ def observe(env: SawyerXYZEnv, raw_observation: np.ndarray) -> MetaworldObservat
         agent_pos=raw_observation[:AGENT_POS_DIM].astype(np.float32),
         goal=raw_observation[GOAL_SLICE].astype(np.float32),
     )
+
+
+def object_position(env: SawyerXYZEnv) -> np.ndarray:
+    """(3,) float32: where the task's object (puck, peg, handle, button) is in the scene now.
+
+    Read from the scene's kinematics rather than from the observation: the one metaworld's reset
+    returns was computed before them (see `reset_env`), and shows a drawer's or a window's handle
+    where it stood in the episode before.
+    """
+    return env._get_curr_obs_combined_no_goal()[OBJECT_SLICE].astype(np.float32)

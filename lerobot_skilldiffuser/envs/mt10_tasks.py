@@ -46,6 +46,9 @@ ACTION_DIM = 4  # hand dx, dy, dz, gripper
 # observations carry it; the frames show it only as a 2 cm marker, or not at all (drawer, button).
 GOAL_SLICE = slice(36, 39)
 GOAL_DIM = 3
+# The position (x, y, z) of the task's object (puck, peg, handle, button) in that observation, after agent_pos.
+OBJECT_SLICE = slice(4, 7)
+OBJECT_DIM = 3
 # Unless told otherwise, the converter and the env draw every frame at the largest multiple of its size
 # up to this many pixels and average it down: 4x at 32 px, where the goal marker covers less than a
 # pixel; a policy that estimates the goal from frames places it better then (benchmarks/LEARNING.md).
