@@ -4,8 +4,8 @@ Each episode is one rollout of metaworld's scripted expert, observed as lerobot'
 observes it (see lerobot_skilldiffuser/envs/mt10_rendering.py), up to and including the action that solved the task:
     observation.image   (S, S, 3) uint8, camera corner2, S = --image_size
     observation.state   (4,) float32, agent_pos: hand x, y, z, gripper opening
-    observation.environment_state   (3,) float32, the task's goal x, y, z (not with --goal_state=false);
-                        (6,) with --object_state=true: then the task's object's x, y, z at the episode's start
+    observation.environment_state   (6,) float32, the task's goal x, y, z, then its object's x, y, z at the
+                        episode's start ((3,), the goal only, with --object_state=false; none with --goal_state=false)
     action              (4,) float32 in [-1, 1]: hand dx, dy, dz, gripper (+1 closes)
     task                the task's instruction, from --instructions
 """
@@ -85,7 +85,7 @@ def resolve_tasks(tasks: str) -> list[str]:
         raise ConversionInputError(f"--tasks={tasks}: {error}") from None
 
 
-def mt10_features(image_size: int, use_videos: bool, goal_state: bool, object_state: bool = False) -> dict[str, dict]:
+def mt10_features(image_size: int, use_videos: bool, goal_state: bool, object_state: bool) -> dict[str, dict]:
     features = {
         "observation.image": {
             "dtype": "video" if use_videos else "image",

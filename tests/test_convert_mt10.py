@@ -162,7 +162,7 @@ def test_goal_state_records_each_episodes_goal_at_every_frame(tmp_path):
     env.close()
     goals = np.stack([dataset[index][OBS_ENV_STATE].numpy() for index in range(len(dataset))])
     assert np.array_equal(goals, np.broadcast_to(goal, goals.shape))
-    assert OBS_ENV_STATE not in mt10.mt10_features(IMAGE_SIZE, use_videos=False, goal_state=False)
+    assert OBS_ENV_STATE not in mt10.mt10_features(IMAGE_SIZE, use_videos=False, goal_state=False, object_state=True)
 
 
 def test_object_state_records_the_objects_start_after_the_goal_at_every_frame(tmp_path):
