@@ -35,11 +35,10 @@ from .mt10_tasks import (
     ACTION_DIM,
     AGENT_POS_DIM,
     FPS,
-    GOAL_DIM,
     MAX_EPISODE_STEPS,
-    OBJECT_DIM,
     Instructions,
     default_supersampling,
+    environment_state_dim,
     parse_tasks,
 )
 
@@ -104,8 +103,8 @@ class MT10EnvConfig(EnvConfig):
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,))
         self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
         if self.goal_state:
-            env_dim = GOAL_DIM + (OBJECT_DIM if self.object_state else 0)
-            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(env_dim,))
+            shape = (environment_state_dim(self.object_state),)
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=shape)
 
     def tasks(self) -> list[str]:
         return parse_tasks(self.task, MT10_GROUP)

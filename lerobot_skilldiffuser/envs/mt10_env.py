@@ -7,7 +7,7 @@ from lerobot.envs.metaworld import MetaworldEnv
 
 from .frame_cache import FrameCache
 from .mt10_rendering import make_env, object_position, reset_env
-from .mt10_tasks import GOAL_DIM, GOAL_SLICE, OBJECT_DIM, Instructions, instruction
+from .mt10_tasks import GOAL_DIM, GOAL_SLICE, OBJECT_DIM, Instructions, environment_state_dim, instruction
 
 GOAL_KEY = "environment_state"  # lerobot's preprocess_observation maps it to observation.environment_state
 
@@ -53,7 +53,7 @@ class MT10Env(MetaworldEnv):
         self._object_start = np.zeros(OBJECT_DIM)
         self._frame_cache = FrameCache()
         if goal_state:
-            shape = (GOAL_DIM + (OBJECT_DIM if object_state else 0),)
+            shape = (environment_state_dim(object_state),)
             goal_space = spaces.Box(low=-1000.0, high=1000.0, shape=shape, dtype=np.float64)
             self.observation_space = spaces.Dict({**self.observation_space.spaces, GOAL_KEY: goal_space})
 

@@ -49,6 +49,13 @@ GOAL_DIM = 3
 # The position (x, y, z) of the task's object (puck, peg, handle, button) in that observation, after agent_pos.
 OBJECT_SLICE = slice(4, 7)
 OBJECT_DIM = 3
+
+
+def environment_state_dim(object_state: bool) -> int:
+    """The size of an observed `environment_state`: the goal, then with `object_state` the object's start."""
+    return GOAL_DIM + (OBJECT_DIM if object_state else 0)
+
+
 # Unless told otherwise, the converter and the env draw every frame at the largest multiple of its size
 # up to this many pixels and average it down: 4x at 32 px, where the goal marker covers less than a
 # pixel; a policy that estimates the goal from frames places it better then (benchmarks/LEARNING.md).
