@@ -9,8 +9,9 @@ out on one MT10 task, observed exactly as `--env.type=mt10` observes it (the ben
 rendering), and at every state the policy visits asks metaworld's scripted expert for that task (the
 one that made the demos) what it would do there. Per window of env steps it prints how well the
 policy's hand motion agrees with the expert's (the cosine of their xyz parts, and their norms) and
-the task's own distance `obj_to_target` (for reach, the hand's distance to the goal); per episode,
-success and the closest approach. The offline plan quality scores a policy on the demos' states; this
+the task's own distance `obj_to_target` (for reach, the hand's distance to the goal), the mean gripper
+command of each (+1 closes) and how often the fingers hold the object (metaworld's `grasp_success`); per
+episode, success and the closest approach. The offline plan quality scores a policy on the demos' states; this
 scores it on the states its own actions lead to, which is where a closed loop fails.
 
 With `--goal_readout=true` (a SkillDiffuser trained with `--policy.goal_readout_loss_weight`), every
@@ -52,8 +53,10 @@ from lerobot_skilldiffuser.envs.mt10_tasks import GOAL_DIM, MAX_EPISODE_STEPS, d
 
 EVAL_SEED = 100_000  # bench_learning.py's first evaluation seed (lerobot-eval --seed)
 HAND_MOTION = slice(0, 3)  # the xyz part of a Meta-World action; the 4th is the gripper
+GRIPPER = 3  # the gripper command of a Meta-World action (+1 closes)
 HAND_POSITION = slice(0, 3)  # the hand's xyz in `agent_pos`; the 4th is the gripper's opening
 DISTANCE_KEY = "obj_to_target"  # metaworld's step info: the task's distance to its goal (reach: hand to goal)
+GRASP_KEY = "grasp_success"  # metaworld's step info: whether the fingers hold the task's object
 TASK_KEY = "task"  # the instruction's key in a policy batch, as lerobot-eval passes it
 OBSERVED = ("image", "agent_pos", "goal")  # what an actor is given of each env's `observe` at every step
 
@@ -109,6 +112,9 @@ class Episode:
     hand: np.ndarray | None = None  # (T, 3) the hand's position the policy acted from
     goal: np.ndarray | None = None  # (3,) the task's goal
     goal_estimates: np.ndarray | None = None  # (T, 3) the goal estimated from the frame the policy acted on
+    policy_gripper: np.ndarray | None = None  # (T,) the policy's gripper command
+    expert_gripper: np.ndarray | None = None  # (T,) the expert's gripper command at the same states
+    grasped: np.ndarray | None = None  # (T,) bool, the object held after each action
 
 
 def training_seeds(dataset_root: Path, task: str, episodes: int) -> list[int]:
@@ -162,7 +168,8 @@ def rollouts(
                 records[i].append(
                     (
                         float(info[DISTANCE_KEY]), actions[i, HAND_MOTION], expert_action[HAND_MOTION],
-                        states[i, HAND_POSITION], estimates[i],
+                        states[i, HAND_POSITION], estimates[i], actions[i, GRIPPER], expert_action[GRIPPER],
+                        bool(info[GRASP_KEY]),
                     )
                 )
                 frames[i] = observe(envs[i], raw[i])
@@ -182,6 +189,9 @@ def rollouts(
             hand=np.stack([r[3] for r in records[i]]),
             goal=frames[i].goal,
             goal_estimates=None if estimate_goal is None else np.stack([r[4] for r in records[i]]),
+            policy_gripper=np.array([r[5] for r in records[i]]),
+            expert_gripper=np.array([r[6] for r in records[i]]),
+            grasped=np.array([r[7] for r in records[i]]),
         )
         for i, seed in enumerate(seeds)
     ]
@@ -218,6 +228,9 @@ def summarize(episodes: list[Episode], windows: list[int]) -> dict:
             to_hand = [np.linalg.norm(g - e.hand[start:stop], axis=-1) for g, e in zip(estimates, running, strict=True)]
             row["readout_to_goal"] = float(np.median(np.concatenate(to_goal)))
             row["readout_to_hand"] = float(np.median(np.concatenate(to_hand)))
+        if all(e.grasped is not None for e in running):
+            for name in ("policy_gripper", "expert_gripper", "grasped"):
+                row[name] = float(np.concatenate([getattr(e, name)[start:stop] for e in running]).mean())
         rows.append(row)
     return {
         "episodes": len(episodes),
@@ -261,18 +274,25 @@ def format_report(summary: dict, task: str, seeds_from: str, expert_drives: bool
     )
     readout = all("readout_to_goal" in row for row in summary["windows"])
     readout_columns = " read-out to goal (median) | read-out to hand (median) |" if readout else ""
+    gripper = all("grasped" in row for row in summary["windows"])
+    gripper_columns = " policy gripper | expert gripper | object held |" if gripper else ""
     lines = [
         headline,
         "",
         "| env steps | episodes running | cosine to the expert's motion | policy norm | expert norm | distance |"
-        + readout_columns,
-        "|---|---|---|---|---|---|" + "---|---|" * readout,
+        + readout_columns + gripper_columns,
+        "|---|---|---|---|---|---|" + "---|---|" * readout + "---|---|---|" * gripper,
     ]
     for row in summary["windows"]:
         lines.append(
             f"| {row['steps'][0]}-{row['steps'][1]} | {row['episodes_running']} | {row['cosine']:.2f} | "
             f"{row['policy_norm']:.2f} | {row['expert_norm']:.2f} | {row['distance']:.3f} |"
             + (f" {row['readout_to_goal']:.3f} | {row['readout_to_hand']:.3f} |" if readout else "")
+            + (
+                f" {row['policy_gripper']:.2f} | {row['expert_gripper']:.2f} | {row['grasped']:.0%} |"
+                if gripper
+                else ""
+            )
         )
     return "\n".join(lines)
 
@@ -283,7 +303,7 @@ def goal_readout_estimator(checkpoint: Path) -> GoalEstimator:
 
     The read-out is trained on the latents of the trained (not the EMA) encoder, so it reads those;
     either output is the normalized `observation.environment_state`, unnormalized with the checkpoint's stats,
-    whose first values are the goal (an object's start follows them with `skilldiffuser-convert --object_state`).
+    whose first values are the goal (an object's position follows them with `skilldiffuser-convert --object_state`).
     """
     config = PreTrainedConfig.from_pretrained(checkpoint)
     config.device = "cpu"

@@ -86,6 +86,25 @@ def test_summary_windows_average_the_steps_they_hold(probe):
     assert summary["closest_approach_median"] == pytest.approx((0.1 + 0.02) / 2)
 
 
+def test_the_gripper_columns_compare_the_commands_and_count_the_steps_holding_the_object(probe):
+    closing = lambda images, states, goals: np.tile([0.0, 0.0, 0.0, 1.0], (len(states), 1))  # noqa: E731
+    episodes = probe.rollouts(closing, "pick-place-v3", IMAGE_SIZE, SEEDS, max_steps=6)
+    (row,) = probe.summarize(episodes, [0, 6])["windows"]
+    assert row["policy_gripper"] == 1.0
+    assert row["expert_gripper"] <= 0.0  # far from the puck the expert does not close
+    assert row["grasped"] == 0.0  # closed in the air, the fingers hold nothing
+    report = probe.format_report(probe.summarize(episodes, [0, 6]), "pick-place-v3", "seeds 3+")
+    assert "| policy gripper | expert gripper | object held |" in report and "| 1.00 |" in report
+    held = probe.Episode(
+        0, False, np.ones(4), np.ones((4, 3)), np.ones((4, 3)),
+        policy_gripper=np.ones(4), expert_gripper=-np.ones(4), grasped=np.array([False, True, True, True]),
+    )
+    (row,) = probe.summarize([held], [0, 4])["windows"]
+    assert (row["policy_gripper"], row["expert_gripper"], row["grasped"]) == (1.0, -1.0, 0.75)
+    without = probe.Episode(0, False, np.ones(4), np.ones((4, 3)), np.ones((4, 3)))
+    assert "grasped" not in probe.summarize([without], [0, 4])["windows"][0]
+
+
 def test_rollouts_render_as_the_policy_was_trained(probe):
     """With --supersampling the actor sees the supersampled env's frames, not the plain ones."""
     seen = []
@@ -171,7 +190,7 @@ def test_the_goal_estimator_of_a_checkpoint_that_estimates_its_state_reads_its_e
     probe, text_encoder, tmp_path
 ):
     low, high = 0.5, 1.5
-    policy, preprocessor, postprocessor = untrained_env_policy(  # the goal, then the object's start
+    policy, preprocessor, postprocessor = untrained_env_policy(  # the goal, then the object's position
         text_encoder, IMAGE_SIZE, state_dim=4, action_dim=4, goal_dim=6, goal_range=(low, high), estimate_goal=True
     )
     save_checkpoint(tmp_path, policy, preprocessor, postprocessor)
