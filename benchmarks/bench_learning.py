@@ -106,8 +106,8 @@ class LearningBenchmarkConfig:
     # policy reads it as its environment state. Otherwise the goal is SkillDiffuser's training target
     # only, the envs never observe it, and lerobot's diffusion policy trains on copies without it.
     goal_state: bool = False
-    # Record the task's object's start position after the goal (`skilldiffuser-convert mt10 --object_state`,
-    # its default): SkillDiffuser's estimator learns it beside the goal; with --goal_state the envs observe it too.
+    # Record the task's object's position after the goal (`skilldiffuser-convert mt10 --object_state`, its
+    # default): SkillDiffuser's estimator learns its start beside the goal; with --goal_state the envs observe it too.
     object_state: bool = True
     # Train SkillDiffuser's goal read-out at this weight (`--policy.goal_readout_loss_weight`; 0: off).
     goal_readout: float = 0.0

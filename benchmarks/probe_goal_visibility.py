@@ -179,7 +179,7 @@ def demo_frames(cfg: ProbeConfig) -> tuple[Tensor, Tensor]:
         keep &= (columns["frame_index"] >= first) & (columns["frame_index"] <= last)
     rows = dataset.hf_dataset.select(torch.nonzero(keep)[:, 0].tolist())[:]
     (image_key,) = dataset.meta.camera_keys
-    # The goal comes first in the recorded state (the object's start follows it, `--object_state`).
+    # The goal comes first in the recorded state (the object's position follows it, `--object_state`).
     return torch.stack(rows[image_key]), torch.stack(rows[OBS_ENV_STATE])[:, :GOAL_DIM].float()
 
 

@@ -4,8 +4,8 @@ Each episode is one rollout of metaworld's scripted expert, observed as lerobot'
 observes it (see lerobot_skilldiffuser/envs/mt10_rendering.py), up to and including the action that solved the task:
     observation.image   (S, S, 3) uint8, camera corner2, S = --image_size
     observation.state   (4,) float32, agent_pos: hand x, y, z, gripper opening
-    observation.environment_state   (6,) float32, the task's goal x, y, z, then its object's x, y, z at the
-                        episode's start ((3,), the goal only, with --object_state=false; none with --goal_state=false)
+    observation.environment_state   (6,) float32, the task's goal x, y, z, then its object's x, y, z in that
+                        frame ((3,), the goal only, with --object_state=false; none with --goal_state=false)
     action              (4,) float32 in [-1, 1]: hand dx, dy, dz, gripper (+1 closes)
     task                the task's instruction, from --instructions
 """
@@ -55,7 +55,7 @@ ROBOT_TYPE = "sawyer"
 IMAGE_NAMES = ["height", "width", "channels"]
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
 GOAL_NAMES = ["goal_x", "goal_y", "goal_z"]
-OBJECT_NAMES = ["object_start_x", "object_start_y", "object_start_z"]
+OBJECT_NAMES = ["object_x", "object_y", "object_z"]
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
 MT10_HUB_TAGS = ["metaworld", "mt10"]
 
@@ -102,11 +102,10 @@ def mt10_features(image_size: int, use_videos: bool, goal_state: bool, object_st
 
 
 def environment_state(episode: Episode, object_state: bool) -> np.ndarray:
-    """(T, 3) the goal before each action; with `object_state` (T, 6): then the object's start position."""
+    """(T, 3) the goal before each action; with `object_state` (T, 6): then the object's position."""
     if not object_state:
         return episode.goals
-    object_start = np.broadcast_to(episode.object_start, episode.goals.shape)
-    return np.concatenate([episode.goals, object_start], axis=1)
+    return np.concatenate([episode.goals, episode.objects], axis=1)
 
 
 def slot_specs(cfg: Mt10ConvertConfig, tasks: list[str]) -> list[SlotSpec]:
@@ -304,8 +303,8 @@ def _goal_note(cfg: Mt10ConvertConfig) -> str:
     if not cfg.goal_state:
         return ""
     objects = (
-        ", then the task's object's position at the episode's start (Meta-World's observation[4:7] after reset; "
-        "`--env.object_state=true` as well)"
+        ", then the task's object's position in the same frame (Meta-World's observation[4:7], read from the "
+        "scene; `--env.object_state=true` as well)"
         if cfg.object_state
         else ""
     )

@@ -38,7 +38,7 @@ class Episode:
     images: np.ndarray  # (T, H, W, 3) uint8, the frame before each action
     states: np.ndarray  # (T, 4) float32, agent_pos before each action
     goals: np.ndarray  # (T, 3) float32, the task's goal position before each action
-    object_start: np.ndarray  # (3,) float32, the task's object's position at reset
+    objects: np.ndarray  # (T, 3) float32, the task's object's position before each action
     actions: np.ndarray  # (T, 4) float32, in [-1, 1]
 
 
@@ -64,8 +64,7 @@ def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int, act
     """
     noise = np.random.default_rng(seed)
     raw_observation = reset_env(env, seed)
-    object_start = object_position(env)
-    images, states, goals, actions = [], [], [], []
+    images, states, goals, objects, actions = [], [], [], [], []
     success = False
     for _ in range(max_steps):
         observation = observe(env, raw_observation)
@@ -74,6 +73,7 @@ def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int, act
         images.append(observation.image)
         states.append(observation.agent_pos)
         goals.append(observation.goal)
+        objects.append(object_position(env))
         actions.append(action)
         if action_noise > 0:
             executed = action + noise.normal(0.0, action_noise, action.shape)
@@ -84,7 +84,9 @@ def run_expert(env: SawyerXYZEnv, expert: Policy, seed: int, max_steps: int, act
         success = bool(info["success"])
         if success:
             break
-    return Episode(seed, success, np.stack(images), np.stack(states), np.stack(goals), object_start, np.stack(actions))
+    return Episode(
+        seed, success, np.stack(images), np.stack(states), np.stack(goals), np.stack(objects), np.stack(actions)
+    )
 
 
 def collect_slot(spec: SlotSpec, env: SawyerXYZEnv) -> SlotResult:

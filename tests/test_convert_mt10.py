@@ -165,11 +165,11 @@ def test_goal_state_records_each_episodes_goal_at_every_frame(tmp_path):
     assert OBS_ENV_STATE not in mt10.mt10_features(IMAGE_SIZE, use_videos=False, goal_state=False, object_state=True)
 
 
-def test_object_state_records_the_objects_start_after_the_goal_at_every_frame(tmp_path):
+def test_object_state_records_the_objects_position_after_the_goal_in_every_frame(tmp_path):
     task, root = "drawer-open-v3", tmp_path / "object"
     assert main([*mt10_args(root), f"--tasks={task}", "--episodes_per_task=1"]) == 0  # recorded by default
     dataset = LeRobotDataset(REPO_ID, root=root)
-    assert dataset.features[OBS_ENV_STATE]["names"][3:] == ["object_start_x", "object_start_y", "object_start_z"]
+    assert dataset.features[OBS_ENV_STATE]["names"][3:] == ["object_x", "object_y", "object_z"]
     seed = json.loads((root / REPORT_FILE).read_text())["episodes"][0]["seed"]
     env = make_env(task, IMAGE_SIZE)
     stale = reset_env(env, seed)[4:7]  # metaworld's reset observes the handle where it stood before
@@ -177,10 +177,12 @@ def test_object_state_records_the_objects_start_after_the_goal_at_every_frame(tm
     settled = env.step(np.zeros(4, dtype=np.float32))[0][4:7]  # observed after a physics step: where it is
     env.close()
     states = np.stack([dataset[index][OBS_ENV_STATE].numpy() for index in range(len(dataset))])  # (T, 6)
-    assert np.array_equal(states, np.broadcast_to(states[0], states.shape))
-    np.testing.assert_array_equal(states[0, :3], goal)
+    np.testing.assert_array_equal(states[:, :3], np.broadcast_to(goal, (len(states), 3)))
     np.testing.assert_allclose(states[0, 3:], settled, atol=1e-3)
     assert np.abs(stale - settled).max() > 0.01
+    # The expert pulls the handle out: the recorded position follows it, frame by frame.
+    assert np.linalg.norm(states[-1, 3:] - states[0, 3:]) > 0.05
+    assert np.linalg.norm(np.diff(states[:, 3:], axis=0), axis=1).max() < 0.05
 
 
 def test_mt10_shards_aggregate_into_the_single_run_dataset(mt10_root, tmp_path):

@@ -132,24 +132,26 @@ def test_mt10_env_observes_the_goal_when_asked(text_encoder):
     assert episode["action"].shape == (1, ROLLOUT_STEPS, 4)
 
 
-def test_mt10_env_observes_the_objects_start_after_the_goal_when_asked():
+def test_mt10_env_observes_the_objects_position_after_the_goal_when_asked():
     task, seed = "drawer-open-v3", 3  # metaworld's own reset observes its handle where it stood before
+    action = np.full(4, 0.5)
     env_cfg = MT10EnvConfig(task=task, image_size=32, goal_state=True, object_state=True)
     env = env_cfg.create_envs(n_envs=1)[task][0]
     try:
         first, _ = env.reset(seed=[seed])
-        later = env.step(np.full((1, 4), 0.5))[0]  # the hand moves, the recorded start does not
+        later = env.step(action[None])[0]
     finally:
         env.close()
     reference_env = make_metaworld_env(task, 32)
-    reset_env(reference_env, seed)
+    stale = reset_env(reference_env, seed)[4:7]
     start = object_position(reference_env)
-    settled = reference_env.step(np.zeros(4))[0][4:7]
+    moved = reference_env.step(action)[0][4:7]  # metaworld's own observation after the same step
     reference_env.close()
     assert env_cfg.features["environment_state"].shape == (GOAL_DIM + OBJECT_DIM,)
     np.testing.assert_allclose(first["environment_state"][0, GOAL_DIM:], start, rtol=1e-6)
-    np.testing.assert_allclose(start, settled, atol=1e-3)
-    np.testing.assert_array_equal(later["environment_state"], first["environment_state"])
+    assert np.abs(stale - start).max() > 0.01
+    np.testing.assert_allclose(later["environment_state"][0, GOAL_DIM:], moved, rtol=1e-6)
+    np.testing.assert_array_equal(later["environment_state"][0, :GOAL_DIM], first["environment_state"][0, :GOAL_DIM])
     with pytest.raises(ValueError, match="`object_state` observes the object after the goal"):
         MT10EnvConfig(task=task, object_state=True)
 

@@ -17,7 +17,7 @@ Compared with lerobot's own `--env.type=metaworld`:
   position (Meta-World's observation[36:39]; `skilldiffuser-convert mt10` records it by default),
   and `--env.goal_noise=S` offsets it by a Gaussian error of S meters on each axis, drawn once per
   episode (a goal known only as precisely as a perception would estimate it), and with
-  `--env.object_state=true` the task's object's position at reset follows it (the converter's
+  `--env.object_state=true` the task's object's position follows it (the converter's
   `--object_state=true`);
 Frames, camera, flip and `agent_pos` are those of the converter: both build their envs in
 `lerobot_skilldiffuser.envs.mt10_rendering`. This module stays light (no metaworld import), because
@@ -69,7 +69,7 @@ class MT10EnvConfig(EnvConfig):
     # With goal_state, add to the observed goal an offset drawn once per episode from a Gaussian of this
     # standard deviation on each axis, in meters (0: the true goal). Success is still judged on the true goal.
     goal_noise: float = 0.0
-    # With goal_state, observe after the goal the task's object's position at reset, as the converter's
+    # With goal_state, observe after the goal the task's object's position, as the converter's
     # --object_state (a policy trained on such data that embeds the recorded state, not its estimate).
     object_state: bool = False
     features: dict[str, PolicyFeature] = field(

@@ -7,7 +7,7 @@ from lerobot.envs.metaworld import MetaworldEnv
 
 from .frame_cache import FrameCache
 from .mt10_rendering import make_env, object_position, reset_env
-from .mt10_tasks import GOAL_DIM, GOAL_SLICE, OBJECT_DIM, Instructions, environment_state_dim, instruction
+from .mt10_tasks import GOAL_DIM, GOAL_SLICE, Instructions, environment_state_dim, instruction
 
 GOAL_KEY = "environment_state"  # lerobot's preprocess_observation maps it to observation.environment_state
 
@@ -19,7 +19,7 @@ class MT10Env(MetaworldEnv):
     lerobot's; only the underlying metaworld env is built by `lerobot_skilldiffuser.envs.mt10_rendering`,
     as the MT10 converter builds it. With `goal_state`, observations also carry the task's goal position,
     offset by `goal_noise` meters (standard deviation per axis) drawn at each reset from the reset's seed,
-    and with `object_state` then the task's object's position at reset, as the converter's --object_state.
+    and with `object_state` then the task's object's position, as the converter's --object_state.
     `render()` gives the last observation's frame again while the scene has not moved (`FrameCache`).
     """
 
@@ -50,7 +50,6 @@ class MT10Env(MetaworldEnv):
         self._goal_noise_rng = np.random.default_rng()
         self._goal_offset = np.zeros(GOAL_DIM)
         self.object_state = object_state
-        self._object_start = np.zeros(OBJECT_DIM)
         self._frame_cache = FrameCache()
         if goal_state:
             shape = (environment_state_dim(object_state),)
@@ -71,7 +70,6 @@ class MT10Env(MetaworldEnv):
         self._ensure_env()
         gym.Env.reset(self, seed=seed)
         raw_obs = reset_env(self._env, seed)
-        self._object_start = object_position(self._env)
         return self._format_raw_obs(raw_obs), {"is_success": False}
 
     def _format_raw_obs(self, raw_obs: np.ndarray) -> dict:
@@ -79,7 +77,7 @@ class MT10Env(MetaworldEnv):
         self._frame_cache.store(self._env.data, observation["pixels"])
         if self.goal_state:
             goal = raw_obs[GOAL_SLICE] + self._goal_offset
-            observation[GOAL_KEY] = np.concatenate([goal, self._object_start]) if self.object_state else goal
+            observation[GOAL_KEY] = np.concatenate([goal, object_position(self._env)]) if self.object_state else goal
         return observation
 
     def render(self) -> np.ndarray:

@@ -52,7 +52,7 @@ OBJECT_DIM = 3
 
 
 def environment_state_dim(object_state: bool) -> int:
-    """The size of an observed `environment_state`: the goal, then with `object_state` the object's start."""
+    """The size of an observed `environment_state`: the goal, then with `object_state` the object's position."""
     return GOAL_DIM + (OBJECT_DIM if object_state else 0)
 
 
