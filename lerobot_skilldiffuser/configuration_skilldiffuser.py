@@ -101,6 +101,11 @@ class SkillDiffuserConfig(PreTrainedConfig):
             batch of 32 chunks of 3 tasks brings reach's goal about 11 first frames a step, few
             for an encoder learning a marker of a pixel: a fresh encoder trained on 90 goals, 11
             a step, places new goals to 6.9 cm (1500 steps) and 5.2 cm (3000), 64 a step to 4.3.
+        env_state_estimator_every_frame: With `estimate_env_state`, also train the estimator on
+            each sample's current frame against that frame's recorded state (data that record the
+            state at every frame: `skilldiffuser-convert mt10` records the object's position in
+            each). The policy still embeds the estimate from the episode's first frame; the
+            estimator learns from every view of the scene instead of the few episode starts.
         hidden_dim: Width of the skill predictor and of the latent states.
         skill_predictor_layers / skill_predictor_heads / skill_predictor_mlp_dim /
         skill_predictor_dropout: The skill predictor transformer. The paper's dropout of 0.1
@@ -230,6 +235,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     estimate_env_state: bool = False
     env_state_estimator_replay: int = 0
     env_state_estimator_memory: int = 4096
+    env_state_estimator_every_frame: bool = False
 
     # Skill predictor.
     hidden_dim: int = 128
@@ -402,10 +408,9 @@ class SkillDiffuserConfig(PreTrainedConfig):
                 "`env_state_estimator_replay` must be 0 or more and `env_state_estimator_memory` at least 1. "
                 f"Got {self.env_state_estimator_replay=} and {self.env_state_estimator_memory=}"
             )
-        if self.env_state_estimator_replay > 0 and not self.estimate_env_state:
-            raise ValueError(
-                "`env_state_estimator_replay` replays frames to the estimator: it needs `estimate_env_state=true`."
-            )
+        for name in ("env_state_estimator_replay", "env_state_estimator_every_frame"):
+            if getattr(self, name) and not self.estimate_env_state:
+                raise ValueError(f"`{name}` trains the estimator: it needs `estimate_env_state=true`.")
         if not 0.0 <= self.condition_dropout < 1.0:
             raise ValueError(f"`condition_dropout` must be in [0, 1). Got {self.condition_dropout=}")
         if self.num_skills < 2:

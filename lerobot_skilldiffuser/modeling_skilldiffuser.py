@@ -340,26 +340,44 @@ class SkillDiffuserModel(nn.Module):
             episode_start = {**episode_start, OBS_ENV_STATE: estimate.detach()}
         return observations, episode_start, estimate
 
-    def env_state_estimate_loss(
-        self, estimate: Tensor, episode_start: dict[str, Tensor], target: Tensor
-    ) -> Tensor:
-        """The estimator's MSE: its estimate (B, env_dim) from the episode's first frames (B, ...) per key
-        against their recorded state (B, env_dim); with `env_state_estimator_replay`, in training, over
-        those and as many more first frames replayed from the memory, which first stores these."""
+    def env_state_training_samples(
+        self, batch: dict, episode_start: dict[str, Tensor], observations: dict[str, Tensor], estimate: Tensor
+    ) -> tuple[Tensor, dict[str, Tensor], Tensor]:
+        """The estimator's training samples of a batch: its estimates (N, env_dim), the camera frames
+        (N, C, h, w) per key they were made from and those frames' recorded states (N, env_dim). N = B:
+        each sample's episode-start frame, whose `estimate` (B, env_dim) the policy embeds; with
+        `env_state_estimator_every_frame` N = 2B, each sample's current frame after them."""
+        config = self.config
+        keys = self.observation_encoder.image_keys
+        frames = {key: episode_start[key] for key in keys}
+        target = batch[OBS_ENV_STATE][:, 0]  # (B, env_dim): the episode's first frame's
+        if not config.env_state_estimator_every_frame:
+            return estimate, frames, target
+        current = {key: observations[key][:, config.n_obs_steps - 1] for key in keys}  # (B, C, h, w)
+        current_target = batch[OBS_ENV_STATE][:, config.episode_start_frames + config.n_obs_steps - 1]
+        return (
+            torch.cat([estimate, self.env_state_estimator(current)]),
+            {key: torch.cat([frames[key], current[key]]) for key in keys},
+            torch.cat([target, current_target]),
+        )
+
+    def env_state_estimate_loss(self, estimate: Tensor, frames: dict[str, Tensor], target: Tensor) -> Tensor:
+        """The estimator's MSE: its estimate (N, env_dim) from the camera frames (N, C, h, w) per key
+        against their recorded state (N, env_dim); with `env_state_estimator_replay`, in training, over
+        those and as many more frames replayed from the memory, which first stores these."""
         if self.env_state_memory is None or not self.training:
             return F.mse_loss(estimate, target)
-        frames = {key: episode_start[key] for key in self.observation_encoder.image_keys}
         self.env_state_memory.add({**frames, OBS_ENV_STATE: target})
         replayed = self.env_state_memory.sample(self.config.env_state_estimator_replay)
         replayed_target = replayed.pop(OBS_ENV_STATE)  # (replay, env_dim)
-        # Drawn with replacement from a few hundred episodes, the replayed frames repeat: each distinct one
-        # goes through the estimator once (the same loss and gradients), unless a random shift makes the
-        # repeats differ.
+        # Drawn with replacement from a few hundred episodes' first frames, the replayed frames repeat: each
+        # distinct one goes through the estimator once (the same loss and gradients), unless a random shift
+        # makes the repeats differ.
         if self.config.image_random_shift == 0:
             replayed_estimates = forward_distinct(self.env_state_estimator, replayed)  # (replay, env_dim)
         else:
             replayed_estimates = self.env_state_estimator(replayed)
-        estimates = torch.cat([estimate, replayed_estimates])  # (B + replay, env_dim)
+        estimates = torch.cat([estimate, replayed_estimates])  # (N + replay, env_dim)
         return F.mse_loss(estimates, torch.cat([target, replayed_target]))
 
     def compute_loss(self, batch: dict) -> tuple[Tensor, dict[str, float]]:
@@ -415,7 +433,7 @@ class SkillDiffuserModel(nn.Module):
             if OBS_ENV_STATE not in batch:
                 raise ValueError(f"`estimate_env_state` needs `{OBS_ENV_STATE}` in the training batch.")
             estimate_loss = self.env_state_estimate_loss(
-                env_state_estimate, episode_start_frames, batch[OBS_ENV_STATE][:, 0]  # the first frame's state
+                *self.env_state_training_samples(batch, episode_start_frames, observations, env_state_estimate)
             )
             loss = loss + estimate_loss  # unweighted: the estimator shares no parameters with the other terms
             info["env_state_estimate_loss"] = estimate_loss.item()

@@ -107,9 +107,38 @@ def test_replay_trains_the_estimator_on_remembered_first_frames_too(text_encoder
     assert not any("memory" in name for name in model.state_dict())  # not saved with a checkpoint
 
 
-def test_replay_needs_the_estimator(text_encoder):
+def test_every_frame_also_fits_the_estimate_of_each_current_frame_to_its_own_state(text_encoder):
+    torch.manual_seed(0)
+    config = goal_config(
+        text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True,
+        env_state_estimator_every_frame=True,
+    )
+    policy = SkillDiffuserPolicy(config)
+    model = policy.model
+    batch = start_and_plan_batch(config)
+    batch[OBS_ENV_STATE] = torch.randn(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)  # a state per frame
+    embedded = recorded_inputs(model.observation_encoder.env_state_embedding)
+    policy.eval()  # no codebook update
+    _, info = policy.forward(batch)
+    current = config.episode_start_frames + config.n_obs_steps - 1  # the batch's current frame
+    first_estimate = model.env_state_estimator({IMAGE_KEY: batch[IMAGE_KEY][:, 0]})
+    current_estimate = model.env_state_estimator({IMAGE_KEY: batch[IMAGE_KEY][:, current]})
+    expected = F.mse_loss(
+        torch.cat([first_estimate, current_estimate]),
+        torch.cat([batch[OBS_ENV_STATE][:, 0], batch[OBS_ENV_STATE][:, current]]),
+    )
+    assert info["env_state_estimate_loss"] == pytest.approx(float(expected.detach()), rel=1e-5)
+    only_first = F.mse_loss(first_estimate, batch[OBS_ENV_STATE][:, 0])
+    assert float(expected) != pytest.approx(float(only_first), rel=1e-3)
+    history_and_plan = embedded[0]  # the policy still embeds the episode start's estimate
+    torch.testing.assert_close(history_and_plan, first_estimate.detach().unsqueeze(1).expand_as(history_and_plan))
+
+
+def test_replay_and_every_frame_need_the_estimator(text_encoder):
     with pytest.raises(ValueError, match="env_state_estimator_replay.*estimate_env_state=true"):
         goal_config(text_encoder, use_env_state=True, env_state_estimator_replay=4)
+    with pytest.raises(ValueError, match="env_state_estimator_every_frame.*estimate_env_state=true"):
+        goal_config(text_encoder, use_env_state=True, env_state_estimator_every_frame=True)
     with pytest.raises(ValueError, match="env_state_estimator_memory` at least 1"):
         goal_config(
             text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True,
