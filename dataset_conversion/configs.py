@@ -147,7 +147,7 @@ class Mt10ConvertConfig:
     goal_state: bool = True
     # With --goal_state, record after the goal the position (x, y, z) of the task's object (puck, peg,
     # handle, button; Meta-World's observation[4:7]) in each frame: configs/mt10_cpu.json's estimator learns
-    # to find its start in the first frame beside the goal, and its latents to carry where it goes. false: the goal only.
+    # to find its start in the first frame beside the goal. false: the goal only.
     object_state: bool = True
     # Render without shadows and multisampling: several times faster on a CPU renderer.
     fast_rendering: bool = True
