@@ -370,7 +370,7 @@ class SkillDiffuserModel(nn.Module):
         self.env_state_memory.add({**frames, OBS_ENV_STATE: target})
         replayed = self.env_state_memory.sample(self.config.env_state_estimator_replay)
         replayed_target = replayed.pop(OBS_ENV_STATE)  # (replay, env_dim)
-        # Drawn with replacement from a few hundred episodes' first frames, the replayed frames repeat: each
+        # Drawn with replacement, the replayed frames repeat (a few hundred episodes' first frames): each
         # distinct one goes through the estimator once (the same loss and gradients), unless a random shift
         # makes the repeats differ.
         if self.config.image_random_shift == 0:
