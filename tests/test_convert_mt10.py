@@ -334,7 +334,7 @@ def test_card_reports_rendering_filtering_and_success_rates(tmp_path):
     assert "environment_state" not in card
     with_goal = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3")  # the default
     assert "`observation.environment_state` is the task's goal position" in card_description(with_goal, tallies)
-    assert "then the task's object's position at the episode's start" in card_description(with_goal, tallies)
+    assert "then the task's object's position in the same frame" in card_description(with_goal, tallies)
     goal_only = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", object_state=False)
     assert "object" not in card_description(goal_only, tallies)
     multisampled = Mt10ConvertConfig(repo_id=REPO_ID, root=tmp_path, tasks="reach-v3", multisampling=True)
