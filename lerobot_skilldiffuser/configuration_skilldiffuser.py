@@ -106,6 +106,16 @@ class SkillDiffuserConfig(PreTrainedConfig):
             state at every frame: `skilldiffuser-convert mt10` records the object's position in
             each). The policy still embeds the estimate from the episode's first frame; the
             estimator learns from every view of the scene instead of the few episode starts.
+        env_state_estimate_per_frame: With `estimate_env_state`, estimate the state from every
+            frame (each history, plan and episode-start frame its own estimate, trained on that
+            frame's recorded state) instead of once from the episode's first frame, so that what
+            moves (MT10's object, carried) moves in the latents too. Needs data that record the
+            state at every frame.
+        env_state_offset_state_dims: With `env_state_estimate_per_frame` and `use_state`, one robot-state index
+            per environment-state dimension: the estimator predicts each dimension as an offset
+            from that (normalized) robot-state value, e.g. [0, 1, 2, 0, 1, 2] for MT10's goal and
+            object from the hand's x, y, z. Where the hand is in the frame, the offset is read
+            against it. None: absolute estimates.
         hidden_dim: Width of the skill predictor and of the latent states.
         skill_predictor_layers / skill_predictor_heads / skill_predictor_mlp_dim /
         skill_predictor_dropout: The skill predictor transformer. The paper's dropout of 0.1
@@ -236,6 +246,8 @@ class SkillDiffuserConfig(PreTrainedConfig):
     env_state_estimator_replay: int = 0
     env_state_estimator_memory: int = 4096
     env_state_estimator_every_frame: bool = False
+    env_state_estimate_per_frame: bool = False
+    env_state_offset_state_dims: list[int] | None = None
 
     # Skill predictor.
     hidden_dim: int = 128
@@ -408,9 +420,26 @@ class SkillDiffuserConfig(PreTrainedConfig):
                 "`env_state_estimator_replay` must be 0 or more and `env_state_estimator_memory` at least 1. "
                 f"Got {self.env_state_estimator_replay=} and {self.env_state_estimator_memory=}"
             )
-        for name in ("env_state_estimator_replay", "env_state_estimator_every_frame"):
+        for name in (
+            "env_state_estimator_replay",
+            "env_state_estimator_every_frame",
+            "env_state_estimate_per_frame",
+            "env_state_offset_state_dims",
+        ):
             if getattr(self, name) and not self.estimate_env_state:
-                raise ValueError(f"`{name}` trains the estimator: it needs `estimate_env_state=true`.")
+                raise ValueError(f"`{name}` configures the estimator: it needs `estimate_env_state=true`.")
+        start_only_options = self.env_state_estimator_replay or self.env_state_estimator_every_frame
+        if self.env_state_estimate_per_frame and start_only_options:
+            raise ValueError(
+                "`env_state_estimate_per_frame` trains the estimator on every frame of each sample: "
+                "`env_state_estimator_replay` and `env_state_estimator_every_frame` add episode-start and current "
+                "frames to a start-only estimator. Set them to 0 and false."
+            )
+        if self.env_state_offset_state_dims is not None and not (self.use_state and self.env_state_estimate_per_frame):
+            raise ValueError(
+                "`env_state_offset_state_dims` offsets each frame's estimate from that frame's robot state: it needs "
+                "`use_state=true` and `env_state_estimate_per_frame=true`."
+            )
         if not 0.0 <= self.condition_dropout < 1.0:
             raise ValueError(f"`condition_dropout` must be in [0, 1). Got {self.condition_dropout=}")
         if self.num_skills < 2:
@@ -490,6 +519,14 @@ class SkillDiffuserConfig(PreTrainedConfig):
                 "`estimate_env_state`, as the estimator's target), and there is none (MT10: `skilldiffuser-convert "
                 "mt10` records the goal unless `--goal_state=false`)."
             )
+        if self.env_state_offset_state_dims is not None and self.env_state_feature is not None:
+            env_dim, state_dim = self.env_state_feature.shape[0], self.robot_state_feature.shape[0]
+            dims = self.env_state_offset_state_dims
+            if len(dims) != env_dim or not all(0 <= dim < state_dim for dim in dims):
+                raise ValueError(
+                    f"`env_state_offset_state_dims` needs one robot-state index in [0, {state_dim}) per environment-"
+                    f"state dimension ({env_dim}). Got {dims}"
+                )
         if self.goal_readout_loss_weight > 0 and self.env_state_feature is None:
             raise ValueError(
                 "`goal_readout_loss_weight` > 0 needs an `observation.environment_state` feature in the data, "

@@ -26,7 +26,7 @@ from diffusers.schedulers.scheduling_utils import SchedulerMixin
 from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 
 from .configuration_skilldiffuser import SkillDiffuserConfig
@@ -332,6 +332,8 @@ class SkillDiffuserModel(nn.Module):
         Otherwise the inputs unchanged and None."""
         if self.env_state_estimator is None:
             return observations, episode_start, None
+        if self.config.env_state_estimate_per_frame:
+            return self._with_per_frame_env_state_estimates(observations, episode_start)
         first = {key: frames[:, -1] for key, frames in observations.items()} if episode_start is None else episode_start
         estimate = self.env_state_estimator({key: first[key] for key in self.observation_encoder.image_keys})
         steps = observations[self.observation_encoder.image_keys[0]].shape[1]  # T
@@ -339,6 +341,29 @@ class SkillDiffuserModel(nn.Module):
         if episode_start is not None:
             episode_start = {**episode_start, OBS_ENV_STATE: estimate.detach()}
         return observations, episode_start, estimate
+
+    def _with_per_frame_env_state_estimates(
+        self, observations: dict[str, Tensor], episode_start: dict[str, Tensor] | None
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor] | None, Tensor]:
+        """`with_env_state_estimate` with `env_state_estimate_per_frame`: each frame its own estimate; the
+        estimates (B, 1 + T, env_dim) with the episode's first frame's first, (B, T, env_dim) without it."""
+        estimates = self.estimate_env_state_per_frame(observations)  # (B, T, env_dim)
+        observations = {**observations, OBS_ENV_STATE: estimates.detach()}
+        if episode_start is None:
+            return observations, None, estimates
+        first = self.estimate_env_state_per_frame({key: value.unsqueeze(1) for key, value in episode_start.items()})
+        episode_start = {**episode_start, OBS_ENV_STATE: first[:, 0].detach()}
+        return observations, episode_start, torch.cat([first, estimates], dim=1)
+
+    def estimate_env_state_per_frame(self, observations: dict[str, Tensor]) -> Tensor:
+        """Observations (B, T, ...) -> the environment state estimated from each frame (B, T, env_dim), each
+        dimension offset from its robot-state value with `env_state_offset_state_dims`."""
+        keys = self.observation_encoder.image_keys
+        batch_size = observations[keys[0]].shape[0]
+        frames = {key: observations[key].flatten(0, 1) for key in keys}  # (B T, C, h, w)
+        estimates = self.env_state_estimator(frames).unflatten(0, (batch_size, -1))  # (B, T, env_dim)
+        dims = self.config.env_state_offset_state_dims
+        return estimates if dims is None else estimates + observations[OBS_STATE][..., dims]
 
     def env_state_training_samples(
         self, batch: dict, episode_start: dict[str, Tensor], observations: dict[str, Tensor], estimate: Tensor
@@ -432,9 +457,12 @@ class SkillDiffuserModel(nn.Module):
         if env_state_estimate is not None:
             if OBS_ENV_STATE not in batch:
                 raise ValueError(f"`estimate_env_state` needs `{OBS_ENV_STATE}` in the training batch.")
-            estimate_loss = self.env_state_estimate_loss(
-                *self.env_state_training_samples(batch, episode_start_frames, observations, env_state_estimate)
-            )
+            if config.env_state_estimate_per_frame:  # every frame's estimate against its recorded state
+                estimate_loss = F.mse_loss(env_state_estimate, batch[OBS_ENV_STATE])
+            else:
+                estimate_loss = self.env_state_estimate_loss(
+                    *self.env_state_training_samples(batch, episode_start_frames, observations, env_state_estimate)
+                )
             loss = loss + estimate_loss  # unweighted: the estimator shares no parameters with the other terms
             info["env_state_estimate_loss"] = estimate_loss.item()
         if self.goal_readout_head is not None:

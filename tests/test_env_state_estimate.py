@@ -3,7 +3,7 @@
 import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812
-from lerobot.utils.constants import OBS_ENV_STATE
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
 from lerobot_skilldiffuser.diagnostics import plan_quality
 from lerobot_skilldiffuser.modeling_skilldiffuser import SkillDiffuserPolicy
@@ -135,7 +135,7 @@ def test_every_frame_also_fits_the_estimate_of_each_current_frame_to_its_own_sta
 
 
 def test_replay_and_every_frame_need_the_estimator(text_encoder):
-    with pytest.raises(ValueError, match="env_state_estimator_replay.*estimate_env_state=true"):
+    with pytest.raises(ValueError, match="env_state_estimator_replay.*needs `estimate_env_state=true`"):
         goal_config(text_encoder, use_env_state=True, env_state_estimator_replay=4)
     with pytest.raises(ValueError, match="env_state_estimator_every_frame.*estimate_env_state=true"):
         goal_config(text_encoder, use_env_state=True, env_state_estimator_every_frame=True)
@@ -144,3 +144,74 @@ def test_replay_and_every_frame_need_the_estimator(text_encoder):
             text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True,
             env_state_estimator_replay=4, env_state_estimator_memory=0,
         )
+
+
+def per_frame_config(text_encoder, **overrides):
+    return goal_config(
+        text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True,
+        env_state_estimate_per_frame=True, use_state=True, **overrides,
+    )
+
+
+@pytest.mark.parametrize("offset_dims", [None, [0, 1, 2]])
+def test_per_frame_estimates_embed_each_frames_own_and_fit_each_to_its_state(text_encoder, offset_dims):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(per_frame_config(text_encoder, env_state_offset_state_dims=offset_dims))
+    model = policy.model
+    batch = start_and_plan_batch(policy.config)
+    batch[OBS_ENV_STATE] = torch.randn(BATCH, batch[IMAGE_KEY].shape[1], GOAL_DIM)  # a state per frame
+    embedded = recorded_inputs(model.observation_encoder.env_state_embedding)
+    policy.eval()  # no codebook update
+    loss, info = policy.forward(batch)
+    estimates = model.env_state_estimator({IMAGE_KEY: batch[IMAGE_KEY].flatten(0, 1)}).unflatten(0, (BATCH, -1))
+    if offset_dims is not None:
+        estimates = estimates + batch[OBS_STATE][..., offset_dims]
+    expected = F.mse_loss(estimates, batch[OBS_ENV_STATE])  # (B, 1 + T, env_dim): the first frame's first
+    assert info["env_state_estimate_loss"] == pytest.approx(float(expected.detach()), rel=1e-5)
+    history_and_plan, episode_start = embedded
+    torch.testing.assert_close(history_and_plan, estimates[:, 1:].detach())
+    torch.testing.assert_close(episode_start.squeeze(1), estimates[:, 0].detach())
+    assert not torch.allclose(history_and_plan[:, 0], history_and_plan[:, 1])  # each frame its own estimate
+    model.zero_grad()
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.env_state_estimator.head.parameters())
+
+
+def test_offset_estimates_follow_the_robot_state(text_encoder):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(per_frame_config(text_encoder, env_state_offset_state_dims=[3, 0, 0])).eval()
+    observations = {key: value.unsqueeze(1) for key, value in rollout_batch().items() if key != "task"}
+    shift = torch.tensor([1.0, 2.0, 0.0, 3.0])  # the robot state moved, the frames did not
+    moved = {**observations, OBS_STATE: observations[OBS_STATE] + shift}
+    with torch.no_grad():
+        difference = policy.model.estimate_env_state_per_frame(moved) - policy.model.estimate_env_state_per_frame(
+            observations
+        )
+    torch.testing.assert_close(difference, torch.tensor([3.0, 1.0, 1.0]).expand_as(difference))
+
+
+def test_per_frame_rollouts_estimate_from_the_history_and_the_episode_start(text_encoder):
+    torch.manual_seed(0)
+    policy = SkillDiffuserPolicy(per_frame_config(text_encoder)).eval()
+    estimator_inputs = recorded_inputs(policy.model.env_state_estimator)
+    episode = [rollout_batch() for _ in range(policy.config.replan_every + 1)]
+    for observation in episode:
+        policy.select_action(observation)  # the batch has no environment state
+    assert len(estimator_inputs) == 4  # per plan: the history's frames, then the episode's first
+    for frames, observation in zip(estimator_inputs, [episode[0], episode[0], episode[-1], episode[0]], strict=True):
+        torch.testing.assert_close(frames[IMAGE_KEY], observation[IMAGE_KEY])
+
+
+def test_per_frame_and_offset_options_are_checked(text_encoder):
+    with pytest.raises(ValueError, match="env_state_estimate_per_frame.*estimate_env_state=true"):
+        goal_config(text_encoder, use_env_state=True, env_state_estimate_per_frame=True)
+    with pytest.raises(ValueError, match="env_state_estimate_per_frame.*Set them to 0 and false"):
+        per_frame_config(text_encoder, env_state_estimator_replay=4)
+    with pytest.raises(ValueError, match="env_state_offset_state_dims.*env_state_estimate_per_frame=true"):
+        goal_config(
+            text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True,
+            use_state=True, env_state_offset_state_dims=[0, 1, 2],
+        )
+    for dims in ([0, 1], [0, 1, 4]):
+        with pytest.raises(ValueError, match=r"one robot-state index in \[0, 4\) per environment-state dimension"):
+            SkillDiffuserPolicy(per_frame_config(text_encoder, env_state_offset_state_dims=dims))
