@@ -110,7 +110,8 @@ class SkillDiffuserConfig(PreTrainedConfig):
             frame (each history, plan and episode-start frame its own estimate, trained on that
             frame's recorded state) instead of once from the episode's first frame, so that what
             moves (MT10's object, carried) moves in the latents too. Needs data that record the
-            state at every frame.
+            state at every frame. Off: with the offsets below it lowered MT10's push, pick-place and
+            peg-insert-side from 48% to 15% (benchmarks/LEARNING.md, "Told the true object position").
         env_state_offset_state_dims: With `env_state_estimate_per_frame` and `use_state`, one robot-state index
             per environment-state dimension: the estimator predicts each dimension as an offset
             from that (normalized) robot-state value, e.g. [0, 1, 2, 0, 1, 2] for MT10's goal and
