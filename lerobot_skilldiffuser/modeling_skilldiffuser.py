@@ -328,7 +328,8 @@ class SkillDiffuserModel(nn.Module):
     ) -> tuple[dict[str, Tensor], dict[str, Tensor] | None, Tensor | None]:
         """With `estimate_env_state`: the observations (B, T, ...) and the episode's first ones (B, ...)
         per key, each with the environment state estimated from those first frames (from the current
-        ones without them) added, detached; and the estimate (B, env_dim) itself, with its gradient.
+        ones without them) added, detached; and the estimate (B, env_dim) itself, with its gradient
+        (with `env_state_estimate_per_frame` each frame's: see `_with_per_frame_env_state_estimates`).
         Otherwise the inputs unchanged and None."""
         if self.env_state_estimator is None:
             return observations, episode_start, None
