@@ -117,6 +117,8 @@ class SkillDiffuserConfig(PreTrainedConfig):
             from that (normalized) robot-state value, e.g. [0, 1, 2, 0, 1, 2] for MT10's goal and
             object from the hand's x, y, z. Where the hand is in the frame, the offset is read
             against it. None: absolute estimates.
+        env_state_estimator_lr: With `estimate_env_state`, the estimator's own learning rate; None: the
+            image encoder's (`observation_encoder_lr`).
         hidden_dim: Width of the skill predictor and of the latent states.
         skill_predictor_layers / skill_predictor_heads / skill_predictor_mlp_dim /
         skill_predictor_dropout: The skill predictor transformer. The paper's dropout of 0.1
@@ -249,6 +251,7 @@ class SkillDiffuserConfig(PreTrainedConfig):
     env_state_estimator_every_frame: bool = False
     env_state_estimate_per_frame: bool = False
     env_state_offset_state_dims: list[int] | None = None
+    env_state_estimator_lr: float | None = None
 
     # Skill predictor.
     hidden_dim: int = 128
@@ -426,9 +429,12 @@ class SkillDiffuserConfig(PreTrainedConfig):
             "env_state_estimator_every_frame",
             "env_state_estimate_per_frame",
             "env_state_offset_state_dims",
+            "env_state_estimator_lr",
         ):
             if getattr(self, name) and not self.estimate_env_state:
                 raise ValueError(f"`{name}` configures the estimator: it needs `estimate_env_state=true`.")
+        if self.env_state_estimator_lr is not None and self.env_state_estimator_lr <= 0:
+            raise ValueError(f"`env_state_estimator_lr` must be positive. Got {self.env_state_estimator_lr=}")
         start_only_options = self.env_state_estimator_replay or self.env_state_estimator_every_frame
         if self.env_state_estimate_per_frame and start_only_options:
             raise ValueError(

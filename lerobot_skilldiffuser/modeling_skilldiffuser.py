@@ -228,15 +228,17 @@ class SkillDiffuserModel(nn.Module):
         """One Adam group per part; the planner's comes first and takes the optimizer's own `lr`
         (`--optimizer.lr`, preset to `planner_lr`), so that lerobot-train logs the planner's rate."""
         config = self.config
-        return [
+        estimator_has_own_lr = config.env_state_estimator_lr is not None
+        encoders = [self.observation_encoder, *self.readout_heads, *([] if estimator_has_own_lr else self.estimators)]
+        groups = [
             {"params": _trainable(self.planner)},
-            {
-                "params": _trainable(self.observation_encoder, *self.readout_heads, *self.estimators),
-                "lr": config.observation_encoder_lr,
-            },
+            {"params": _trainable(*encoders), "lr": config.observation_encoder_lr},
             {"params": _trainable(self.skill_predictor, self.codebook), "lr": config.skill_predictor_lr},
             {"params": _trainable(*self.action_heads), "lr": config.inverse_dynamics_lr},
         ]
+        if estimator_has_own_lr:
+            groups.append({"params": _trainable(*self.estimators), "lr": config.env_state_estimator_lr})
+        return groups
 
     @property
     def action_heads(self) -> list[nn.Module]:

@@ -215,3 +215,24 @@ def test_per_frame_and_offset_options_are_checked(text_encoder):
     for dims in ([0, 1], [0, 1, 4]):
         with pytest.raises(ValueError, match=r"one robot-state index in \[0, 4\) per environment-state dimension"):
             SkillDiffuserPolicy(per_frame_config(text_encoder, env_state_offset_state_dims=dims))
+
+
+def test_the_estimator_can_learn_at_its_own_rate(text_encoder):
+    config = goal_config(
+        text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True,
+        observation_encoder_lr=1e-4, env_state_estimator_lr=1e-3,
+    )
+    model = SkillDiffuserPolicy(config).model
+    groups = model.optim_groups()
+    estimator = {id(p) for p in model.env_state_estimator.parameters()}
+    (own,) = [group for group in groups if estimator & {id(p) for p in group["params"]}]
+    assert own["lr"] == 1e-3 and {id(p) for p in own["params"]} == estimator
+    encoder = next(group for group in groups if group.get("lr") == 1e-4)
+    assert {id(p) for p in model.observation_encoder.parameters()} <= {id(p) for p in encoder["params"]}
+    with pytest.raises(ValueError, match="env_state_estimator_lr.*estimate_env_state=true"):
+        goal_config(text_encoder, use_env_state=True, env_state_estimator_lr=1e-3)
+    with pytest.raises(ValueError, match="env_state_estimator_lr` must be positive"):
+        goal_config(
+            text_encoder, use_env_state=True, condition_on_episode_start=True, estimate_env_state=True,
+            env_state_estimator_lr=0.0,
+        )
